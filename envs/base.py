@@ -1,0 +1,97 @@
+"""The functional, unbatched task contract.
+
+A task is an object with two pure functions::
+
+    reset(key)           -> State      # key: a raw PRNG key, uint32[2]
+    step(state, action)  -> State      # action: float32[action_size]
+
+Both work on a single environment; batching, time limits, auto-reset and
+episode statistics come from :mod:`envs.wrappers`. Sizes are read with
+``jax.eval_shape`` so asking for them never runs the simulator.
+"""
+
+from __future__ import annotations
+
+import abc
+import functools
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class State:
+    """What a task returns from ``reset`` and ``step`` (one environment).
+
+    Attributes:
+      physics: the task's simulator state (an ``mjx.Data`` for MuJoCo tasks,
+        any pytree for pure-JAX tasks).
+      obs: observation after the step, ``float32[obs_size]``.
+      reward: reward of the step, ``float32[]``.
+      terminated: the episode reached a terminal state (no bootstrap), ``bool[]``.
+      metrics: the reward terms and diagnostics of the step, each ``float32[]``,
+        keyed by the names Gymnasium uses in its ``info`` dict.
+      key: the task's own PRNG key, for tasks with stochastic dynamics.
+    """
+
+    physics: Any
+    obs: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    metrics: Mapping[str, jax.Array]
+    key: jax.Array
+
+
+class Env(abc.ABC):
+    """Base class of every task. Subclasses implement ``reset`` and ``step``.
+
+    Actions live in the box ``[action_low, action_high]``; a task may receive
+    actions outside it (Gymnasium does not clip either), and the trainer clips
+    its samples into the box before stepping.
+    """
+
+    #: Steps after which Gymnasium's registration truncates an episode.
+    episode_length: int = 1000
+
+    @abc.abstractmethod
+    def reset(self, key: jax.Array) -> State:
+        """Starts an episode from the PRNG ``key``."""
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array) -> State:
+        """Advances one environment step (``frame_skip`` physics steps)."""
+
+    @property
+    @abc.abstractmethod
+    def action_size(self) -> int:
+        """Number of action dimensions."""
+
+    @property
+    def action_low(self) -> np.ndarray:
+        """Lower bound of each action dimension (``float32[action_size]``)."""
+        return -np.ones(self.action_size, np.float32)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        """Upper bound of each action dimension (``float32[action_size]``)."""
+        return np.ones(self.action_size, np.float32)
+
+    @functools.cached_property
+    def observation_size(self) -> int:
+        """Number of observation dimensions, from ``jax.eval_shape`` of reset."""
+        state = jax.eval_shape(self.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+        return int(state.obs.shape[-1])
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        """Names of the per-step metrics (reward terms) this task reports."""
+        state = jax.eval_shape(self.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+        return tuple(sorted(state.metrics))
+
+    @property
+    def unwrapped(self) -> Env:
+        return self

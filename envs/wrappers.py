@@ -1,0 +1,282 @@
+"""Wrappers that turn an unbatched task into a batched training environment.
+
+Composed in one place, :func:`wrap_for_training`::
+
+    EpisodeStats(AutoReset(Batch(TimeLimit(task))))
+
+Each wrapper has its own typed state that holds the inner state in ``inner``
+and exposes ``obs``, ``reward``, ``terminated``, ``truncated`` and ``metrics``.
+The states of ``AutoReset`` and ``EpisodeStats`` are batched: their arrays
+carry a leading ``[num_envs]`` axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.base import Env, State
+
+
+class Wrapper:
+    """Forwards everything it does not override to the wrapped env."""
+
+    def __init__(self, env: Any):
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "env":  # not set yet (e.g. during unpickling)
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self) -> Env:
+        return self.env.unwrapped
+
+
+# --------------------------------------------------------------------------- time limit
+
+
+@struct.dataclass
+class TimeLimitState:
+    """A task state plus the number of steps taken since its reset."""
+
+    inner: State
+    steps: jax.Array  # int32[]
+    truncated: jax.Array  # bool[]: this step hit the limit
+
+    @property
+    def obs(self) -> jax.Array:
+        return self.inner.obs
+
+    @property
+    def reward(self) -> jax.Array:
+        return self.inner.reward
+
+    @property
+    def terminated(self) -> jax.Array:
+        return self.inner.terminated
+
+    @property
+    def metrics(self) -> Mapping[str, jax.Array]:
+        return self.inner.metrics
+
+
+class TimeLimit(Wrapper):
+    """Marks ``truncated`` when an episode reaches ``max_steps`` steps.
+
+    As in Gymnasium, an episode can be both terminated and truncated on its
+    last step; consumers give termination priority (no bootstrap).
+    """
+
+    def __init__(self, env: Env, max_steps: int):
+        if max_steps < 1:
+            raise ValueError(f"max_steps={max_steps} must be >= 1")
+        super().__init__(env)
+        self.max_steps = int(max_steps)
+
+    def reset(self, key: jax.Array) -> TimeLimitState:
+        inner = self.env.reset(key)
+        return TimeLimitState(inner, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+
+    def step(self, state: TimeLimitState, action: jax.Array) -> TimeLimitState:
+        inner = self.env.step(state.inner, action)
+        steps = state.steps + 1
+        return TimeLimitState(inner, steps, steps >= self.max_steps)
+
+
+# --------------------------------------------------------------------------- batching
+
+
+class Batch(Wrapper):
+    """Runs ``num_envs`` copies of an unbatched env under ``jax.vmap``.
+
+    ``reset`` takes one key and splits it into one key per environment.
+    """
+
+    def __init__(self, env: Any, num_envs: int):
+        if num_envs < 1:
+            raise ValueError(f"num_envs={num_envs} must be >= 1")
+        super().__init__(env)
+        self.num_envs = int(num_envs)
+
+    def reset(self, key: jax.Array) -> Any:
+        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+
+    def reset_each(self, keys: jax.Array) -> Any:
+        """Resets with one key per environment (``keys: uint32[num_envs, 2]``)."""
+        return jax.vmap(self.env.reset)(keys)
+
+    def step(self, state: Any, action: jax.Array) -> Any:
+        return jax.vmap(self.env.step)(state, action)
+
+
+# --------------------------------------------------------------------------- auto-reset
+
+
+@struct.dataclass
+class AutoResetState:
+    """Batched state after a step with auto-reset.
+
+    ``inner`` already holds the reset state of every environment whose episode
+    ended on this step, so ``obs`` is the first observation of the next
+    episode there; ``final_obs`` is always the observation the step really
+    produced (equal to ``obs`` where the episode goes on).
+    """
+
+    inner: Any
+    key: jax.Array  # uint32[2]: draws the reset keys
+    reward: jax.Array  # [B]
+    terminated: jax.Array  # bool[B]
+    truncated: jax.Array  # bool[B]
+    final_obs: jax.Array  # [B, obs_size]
+    metrics: Mapping[str, jax.Array]  # each [B]
+
+    @property
+    def obs(self) -> jax.Array:
+        return self.inner.obs
+
+    @property
+    def done(self) -> jax.Array:
+        return self.terminated | self.truncated
+
+
+def _select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Per-environment ``where`` over two batched pytrees of the same structure."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        m = jnp.reshape(mask, mask.shape + (1,) * (a.ndim - mask.ndim))
+        return jnp.where(m, a, b)
+
+    return jax.tree.map(pick, on_true, on_false)
+
+
+class AutoReset(Wrapper):
+    """Resets finished episodes of a batched env, keeping the real final obs.
+
+    Each reset draws a fresh key, so episodes start from new random states.
+    The reset runs only on steps where some episode ended (``lax.cond`` on the
+    whole batch), so long synchronised episodes pay for it rarely.
+    """
+
+    def __init__(self, env: Batch):
+        super().__init__(env)
+
+    def reset(self, key: jax.Array) -> AutoResetState:
+        key, reset_key = jax.random.split(key)
+        inner = self.env.reset(reset_key)
+        zeros = jnp.zeros(self.num_envs, jnp.float32)
+        flags = jnp.zeros(self.num_envs, bool)
+        metrics = {k: jnp.zeros_like(v) for k, v in inner.metrics.items()}
+        return AutoResetState(inner, key, zeros, flags, flags, inner.obs, metrics)
+
+    def step(self, state: AutoResetState, action: jax.Array) -> AutoResetState:
+        stepped = self.env.step(state.inner, action)
+        done = stepped.terminated | stepped.truncated
+        key, reset_key = jax.random.split(state.key)
+
+        def reset_done(s: Any) -> Any:
+            fresh = self.env.reset_each(jax.random.split(reset_key, self.num_envs))
+            return _select(done, fresh, s)
+
+        inner = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, stepped)
+        return AutoResetState(
+            inner=inner,
+            key=key,
+            reward=stepped.reward,
+            terminated=stepped.terminated,
+            truncated=stepped.truncated,
+            final_obs=stepped.obs,
+            metrics=dict(stepped.metrics),
+        )
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+@struct.dataclass
+class EpisodeStatsState:
+    """Batched state with running and completed episode statistics.
+
+    ``completed`` marks environments whose episode ended on this step;
+    ``completed_return`` and ``completed_length`` hold that episode's
+    undiscounted return and length there (zero elsewhere).
+    """
+
+    inner: AutoResetState
+    episode_return: jax.Array  # [B] running, of the episode in progress
+    episode_length: jax.Array  # int32[B]
+    completed: jax.Array  # bool[B]
+    completed_return: jax.Array  # [B]
+    completed_length: jax.Array  # int32[B]
+
+    @property
+    def obs(self) -> jax.Array:
+        return self.inner.obs
+
+    @property
+    def final_obs(self) -> jax.Array:
+        return self.inner.final_obs
+
+    @property
+    def reward(self) -> jax.Array:
+        return self.inner.reward
+
+    @property
+    def terminated(self) -> jax.Array:
+        return self.inner.terminated
+
+    @property
+    def truncated(self) -> jax.Array:
+        return self.inner.truncated
+
+    @property
+    def metrics(self) -> Mapping[str, jax.Array]:
+        return self.inner.metrics
+
+
+class EpisodeStats(Wrapper):
+    """Tracks the undiscounted return and length of each episode."""
+
+    def reset(self, key: jax.Array) -> EpisodeStatsState:
+        inner = self.env.reset(key)
+        zeros = jnp.zeros(self.num_envs, jnp.float32)
+        izeros = jnp.zeros(self.num_envs, jnp.int32)
+        flags = jnp.zeros(self.num_envs, bool)
+        return EpisodeStatsState(inner, zeros, izeros, flags, zeros, izeros)
+
+    def step(self, state: EpisodeStatsState, action: jax.Array) -> EpisodeStatsState:
+        inner = self.env.step(state.inner, action)
+        ret = state.episode_return + inner.reward
+        length = state.episode_length + 1
+        done = inner.terminated | inner.truncated
+        return EpisodeStatsState(
+            inner=inner,
+            episode_return=jnp.where(done, 0.0, ret),
+            episode_length=jnp.where(done, 0, length),
+            completed=done,
+            completed_return=jnp.where(done, ret, 0.0),
+            completed_length=jnp.where(done, length, 0),
+        )
+
+
+def wrap_for_training(env: Env, num_envs: int, episode_length: int | None = None) -> EpisodeStats:
+    """The batched, auto-resetting, time-limited env the trainer steps.
+
+    Args:
+      env: an unbatched task.
+      num_envs: number of parallel environments.
+      episode_length: time limit; the task's own (Gymnasium's) when ``None``.
+    """
+    limit = env.episode_length if episode_length is None else episode_length
+    return EpisodeStats(AutoReset(Batch(TimeLimit(env, limit), num_envs)))
+
+
+def wrap_for_eval(env: Env, num_envs: int, episode_length: int | None = None) -> Batch:
+    """A batched, time-limited env without auto-reset, for evaluation."""
+    limit = env.episode_length if episode_length is None else episode_length
+    return Batch(TimeLimit(env, limit), num_envs)
