@@ -1,0 +1,39 @@
+"""ppo_jax: PPO for MuJoCo tasks on MJX where one training iteration is one XLA program.
+
+>>> import ppo_jax
+>>> cfg = ppo_jax.TrainConfig(env="pointmass", total_timesteps=100_000, output_dir=None)
+>>> result = ppo_jax.train(cfg)
+>>> action = result.policy(obs)
+"""
+
+import os as _os
+
+# XLA:CPU's LAPACK thread pool can deadlock MJX's Newton solver at large
+# batches with more than one PJRT thread; one is also faster here.
+_os.environ.setdefault("PJRT_NPROC", "1")
+
+from ppo_jax import gae, losses  # noqa: E402
+from ppo_jax.algos.ppo import Hyperparams, Trainer, TrainState, make_train  # noqa: E402
+from ppo_jax.checkpoint import CheckpointError  # noqa: E402
+from ppo_jax.config import PRESETS, TrainConfig, preset  # noqa: E402
+from ppo_jax.runner import TrainingDiverged, TrainResult, load  # noqa: E402
+from ppo_jax.runner import run as train  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "PRESETS",
+    "CheckpointError",
+    "Hyperparams",
+    "TrainConfig",
+    "TrainResult",
+    "TrainState",
+    "Trainer",
+    "TrainingDiverged",
+    "gae",
+    "load",
+    "losses",
+    "make_train",
+    "preset",
+    "train",
+]

@@ -1,0 +1,1 @@
+"""Update rules of the algorithms ppo_jax trains with."""

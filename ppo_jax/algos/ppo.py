@@ -1,0 +1,244 @@
+"""PPO (Schulman et al. 2017): the compiled training iteration.
+
+One iteration is rollout -> values -> GAE -> ``update_epochs`` epochs of
+``num_minibatches`` Adam steps -> observation statistics. :func:`make_train`
+returns pure functions; ``Trainer.chunk`` scans ``iterations_per_chunk`` of
+them and is the one function the host ``jax.jit``-s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+import envs
+from ppo_jax import losses
+from ppo_jax.config import TrainConfig
+from ppo_jax.gae import compute_gae
+from ppo_jax.networks import Networks, make_networks
+from ppo_jax.normalize import RunningStats
+from ppo_jax.normalize import update as update_stats
+from ppo_jax.rollout import make_rollout, observe
+
+Params = dict[str, Any]
+Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class Hyperparams:
+    """The traced numbers of a run: float32 scalars, so one program serves any value."""
+
+    learning_rate: jax.Array
+    gamma: jax.Array
+    gae_lambda: jax.Array
+    clip_eps: jax.Array
+    vf_coef: jax.Array
+    ent_coef: jax.Array
+    max_grad_norm: jax.Array
+    target_kl: jax.Array  # +inf when off
+    reward_scale: jax.Array
+    anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig) -> Hyperparams:
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(
+            learning_rate=f(cfg.learning_rate),
+            gamma=f(cfg.gamma),
+            gae_lambda=f(cfg.gae_lambda),
+            clip_eps=f(cfg.clip_eps),
+            vf_coef=f(cfg.vf_coef),
+            ent_coef=f(cfg.ent_coef),
+            max_grad_norm=f(cfg.max_grad_norm),
+            target_kl=f(jnp.inf if cfg.target_kl is None else cfg.target_kl),
+            reward_scale=f(cfg.reward_scale),
+            anneal_iterations=f(cfg.num_iterations if cfg.anneal_lr else jnp.inf),
+        )
+
+
+@struct.dataclass
+class TrainState:
+    """Everything needed to continue a run bit for bit."""
+
+    params: Params  # {"policy": ..., "value": ...}
+    opt_state: optax.OptState
+    obs_stats: RunningStats
+    env_state: Any  # envs.wrappers.EpisodeStatsState, batched
+    key: jax.Array  # uint32[2]
+    iteration: jax.Array  # int32[]: iterations done; env steps = iteration * batch_size
+    hparams: Hyperparams
+
+
+@struct.dataclass
+class Batch:
+    """Flat ``[N, ...]`` training data of one iteration."""
+
+    obs: jax.Array
+    raw_action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+
+
+def _optimizer(max_grad_norm: jax.Array, adam_eps: float) -> optax.GradientTransformation:
+    """Global-norm clipping then Adam's scaling; the step size is applied by the caller."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam(eps=adam_eps))
+
+
+def current_learning_rate(hp: Hyperparams, iteration: jax.Array) -> jax.Array:
+    """Linear decay to zero at ``anneal_iterations`` (constant when that is infinite)."""
+    frac = jnp.clip(1.0 - iteration.astype(jnp.float32) / hp.anneal_iterations, 0.0, 1.0)
+    return hp.learning_rate * frac
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The pure functions of one configured run (no state of their own)."""
+
+    config: TrainConfig
+    env: Any  # batched training env
+    networks: Networks
+    init: Callable[[jax.Array], TrainState]
+    iteration: Callable[[TrainState], tuple[TrainState, Metrics]]
+    chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
+    metric_names: tuple[str, ...]
+
+
+def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
+    """Builds the pure training functions for ``cfg`` on ``task`` (default: ``envs.make(cfg.env)``)."""
+    task = envs.make(cfg.env, **cfg.env_kwargs) if task is None else task
+    env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length)
+    networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
+    rollout = make_rollout(env, networks, cfg.unroll_length, cfg.normalize_observations)
+    see = lambda stats, obs: observe(cfg.normalize_observations, stats, obs)  # noqa: E731
+    n_mb, mb_size = cfg.num_minibatches, cfg.minibatch_size
+
+    def init(key: jax.Array) -> TrainState:
+        key, env_key, pi_key, v_key = jax.random.split(key, 4)
+        env_state = env.reset(env_key)
+        dummy = jnp.zeros((1, task.observation_size), jnp.float32)
+        params = {"policy": networks.policy.init(pi_key, dummy), "value": networks.value.init(v_key, dummy)}
+        return TrainState(
+            params=params,
+            # The threshold only enters `update`; the state's structure does not depend on it.
+            opt_state=_optimizer(jnp.float32(1.0), cfg.adam_eps).init(params),
+            obs_stats=RunningStats.create(task.observation_size),
+            env_state=env_state,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            hparams=Hyperparams.from_config(cfg),
+        )
+
+    def loss_fn(params: Params, mb: Batch, stats: RunningStats, hp: Hyperparams):
+        obs = see(stats, mb.obs)
+        mean, log_std = networks.policy.apply(params["policy"], obs)
+        values = networks.value.apply(params["value"], obs)
+        adv = losses.normalize_advantages(mb.advantage) if cfg.normalize_advantages else mb.advantage
+        return losses.ppo_loss(
+            log_prob=networks.box.log_prob(mean, log_std, mb.raw_action),
+            old_log_prob=mb.log_prob,
+            advantages=adv,
+            values=values,
+            old_values=mb.value,
+            returns=mb.ret,
+            entropy=networks.box.entropy(log_std),
+            clip_eps=hp.clip_eps,
+            vf_coef=hp.vf_coef,
+            ent_coef=hp.ent_coef,
+            clip_value=cfg.clip_value,
+        )
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def sgd_step(params: Params, opt_state: Any, mb: Batch, stats: RunningStats, hp: Hyperparams, lr: jax.Array):
+        (_, metrics), grads = grad_fn(params, mb, stats, hp)
+        updates, opt_state = _optimizer(hp.max_grad_norm, cfg.adam_eps).update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+        return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}
+
+    def update(state: TrainState, batch: Batch, lr: jax.Array, key: jax.Array):
+        hp, stats = state.hparams, state.obs_stats
+
+        def minibatch(carry, mb: Batch):
+            params, opt_state, stopped = carry
+
+            def apply(args):
+                params, opt_state = args
+                params, opt_state, m = sgd_step(params, opt_state, mb, stats, hp, lr)
+                return params, opt_state, m, jnp.float32(1.0)
+
+            def skip(args):
+                params, opt_state = args
+                shapes = jax.eval_shape(sgd_step, params, opt_state, mb, stats, hp, lr)[2]
+                zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+                return params, opt_state, zeros, jnp.float32(0.0)
+
+            params, opt_state, m, applied = jax.lax.cond(stopped, skip, apply, (params, opt_state))
+            return (params, opt_state, stopped), (m, applied)
+
+        def epoch(carry, epoch_key):
+            params, opt_state, stopped = carry
+            perm = jax.random.permutation(epoch_key, cfg.batch_size)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
+            (params, opt_state, _), (m, applied) = jax.lax.scan(minibatch, (params, opt_state, stopped), mbs)
+            n = jnp.maximum(applied.sum(), 1.0)
+            epoch_metrics = jax.tree.map(lambda x: jnp.sum(x * applied) / n, m)
+            stopped = stopped | (epoch_metrics["approx_kl"] > hp.target_kl)
+            return (params, opt_state, stopped), (epoch_metrics, applied.sum())
+
+        keys = jax.random.split(key, cfg.update_epochs)
+        (params, opt_state, _), (m, applied) = jax.lax.scan(
+            epoch, (state.params, state.opt_state, jnp.zeros((), bool)), keys
+        )
+        weights = applied / jnp.maximum(applied.sum(), 1.0)
+        metrics = jax.tree.map(lambda x: jnp.sum(x * weights), m)
+        metrics["minibatch_updates"] = applied.sum()
+        return params, opt_state, metrics
+
+    def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
+        hp = state.hparams
+        key, rollout_key, update_key = jax.random.split(state.key, 3)
+        env_state, tr, sums = rollout(state.params["policy"], state.obs_stats, state.env_state, rollout_key)
+
+        values = networks.value.apply(state.params["value"], see(state.obs_stats, tr.obs))
+        next_values = networks.value.apply(state.params["value"], see(state.obs_stats, tr.final_obs))
+        advantages, returns = compute_gae(
+            tr.reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
+        )
+        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
+        batch = Batch(flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(values), flat(advantages), flat(returns))
+
+        lr = current_learning_rate(hp, state.iteration)
+        params, opt_state, train_metrics = update(state, batch, lr, update_key)
+        obs_stats = update_stats(state.obs_stats, tr.obs) if cfg.normalize_observations else state.obs_stats
+
+        steps = jnp.float32(cfg.batch_size)
+        metrics = {f"train/{k}": v for k, v in train_metrics.items()}
+        metrics["train/learning_rate"] = lr
+        metrics["train/param_norm"] = optax.global_norm(params)
+        metrics["train/value_mean"] = values.mean()
+        metrics["train/return_target_mean"] = returns.mean()
+        metrics["episode/count"] = sums.count
+        metrics["episode/return"] = sums.return_sum / jnp.maximum(sums.count, 1.0)
+        metrics["episode/length"] = sums.length_sum / jnp.maximum(sums.count, 1.0)
+        metrics["rollout/reward"] = tr.reward.mean()
+        metrics["rollout/terminated"] = tr.terminated.mean()
+        metrics["rollout/truncated"] = tr.truncated.mean()
+        metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
+        new_state = TrainState(params, opt_state, obs_stats, env_state, key, state.iteration + 1, hp)
+        return new_state, metrics
+
+    def chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+        """``iterations_per_chunk`` iterations; metrics stacked along a leading axis."""
+        return jax.lax.scan(lambda s, _: iteration(s), state, None, length=cfg.iterations_per_chunk)
+
+    names = tuple(sorted(jax.eval_shape(iteration, jax.eval_shape(init, jax.random.PRNGKey(0)))[1]))
+    return Trainer(cfg, env, networks, init, iteration, chunk, names)
+

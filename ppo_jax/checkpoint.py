@@ -1,0 +1,66 @@
+"""Saving and restoring the whole train state with orbax.
+
+The state is flattened to its leaves; zero-size leaves (an MJX ``Data`` has
+several, e.g. ``mocap_pos`` of shape ``[B, 0, 3]``) carry no data and are
+rebuilt from the template on restore, since orbax refuses to write them.
+Each save is atomic (orbax writes to a temporary directory and renames), so
+an interrupted or failed run never damages the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing or does not fit the run's configuration."""
+
+
+def _payload(state: Any) -> dict[str, Any]:
+    leaves = jax.tree.leaves(state)
+    return {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves) if np.size(leaf) > 0}
+
+
+class Checkpointer:
+    """Keeps the ``max_to_keep`` newest train states under ``directory``, keyed by iteration."""
+
+    def __init__(self, directory: str | Path, max_to_keep: int = 3):
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: Any) -> None:
+        self._manager.save(step, args=ocp.args.StandardSave(_payload(state)), force=True)
+        self._manager.wait_until_finished()
+
+    def restore(self, template: Any, step: int | None = None) -> Any:
+        """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}; was the run saved (it saves at the end)?")
+        leaves, treedef = jax.tree.flatten(template)
+        abstract = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in _payload(template).items()}
+        try:
+            restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except (ValueError, KeyError, FileNotFoundError) as err:
+            raise CheckpointError(
+                f"checkpoint {self.directory / str(step)} does not match this configuration "
+                f"(made with other sizes or another task?): {err}"
+            ) from err
+        out = [
+            restored[f"leaf_{i:05d}"] if np.size(leaf) > 0 else jnp.zeros(np.shape(leaf), leaf.dtype)
+            for i, leaf in enumerate(leaves)
+        ]
+        return jax.tree.unflatten(treedef, out)
+
+    def close(self) -> None:
+        self._manager.close()

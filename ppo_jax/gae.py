@@ -1,0 +1,47 @@
+"""Generalised advantage estimation with termination vs truncation."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def compute_gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    next_values: jax.Array,
+    terminated: jax.Array,
+    truncated: jax.Array,
+    gamma: float | jax.Array,
+    gae_lambda: float | jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """GAE(lambda) over a rollout; every array is ``[T, B]``.
+
+    Args:
+      rewards: ``r_t``.
+      values: ``V(s_t)``.
+      next_values: value of the observation that followed step ``t``; at a
+        truncation, of the real final observation (not the reset one).
+      terminated: the episode ended in a terminal state at step ``t``.
+      truncated: the episode was cut (time limit) at step ``t``.
+      gamma, gae_lambda: discount and GAE lambda (may be traced).
+
+    Returns:
+      ``(advantages, returns)`` with
+      ``delta_t = r_t + gamma (1 - terminated_t) next_values_t - values_t``,
+      ``A_t = delta_t + gamma lambda (1 - (terminated_t or truncated_t)) A_{t+1}``
+      (``A_T = 0`` beyond the last step) and ``returns = advantages + values``.
+    """
+    terminated = terminated.astype(jnp.float32)
+    episode_goes_on = 1.0 - jnp.maximum(terminated, truncated.astype(jnp.float32))
+    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+
+    def backward(next_adv: jax.Array, xs: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        delta, goes_on = xs
+        adv = delta + gamma * gae_lambda * goes_on * next_adv
+        return adv, adv
+
+    _, advantages = jax.lax.scan(
+        backward, jnp.zeros_like(deltas[0]), (deltas, episode_goes_on), reverse=True
+    )
+    return advantages, advantages + values

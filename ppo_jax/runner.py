@@ -1,0 +1,322 @@
+"""The host loop: compiled chunks, evaluation, logs, checkpoints and resume.
+
+Nothing here runs inside the compiled program; the loop calls the compiled
+chunk, then turns its stacked metrics into floats for the logs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ppo_jax.algos.ppo import Hyperparams, Trainer, TrainState, make_train
+from ppo_jax.checkpoint import Checkpointer, CheckpointError
+from ppo_jax.config import STATIC_FIELDS, TrainConfig
+from ppo_jax.evaluation import make_evaluator, make_policy
+
+ProgressFn = Callable[[int, Mapping[str, float]], None]
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or the parameters became non-finite; the last good checkpoint is kept."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What a run produced.
+
+    Attributes:
+      config: the run's configuration.
+      state: the final :class:`~ppo_jax.algos.ppo.TrainState`.
+      metrics: per-iteration metrics, each ``float64[num_iterations]``, plus
+        ``iteration`` and ``env_steps``.
+      evals: evaluations: ``env_steps``, ``return`` (mean), ``return_std``, ``length``.
+      run_dir: where logs and checkpoints were written (``None`` if nowhere).
+      policy: deterministic ``policy(obs) -> action`` with the normaliser
+        inside; ``obs`` is ``[obs_size]`` or ``[N, obs_size]``.
+    """
+
+    config: TrainConfig
+    state: TrainState
+    metrics: dict[str, np.ndarray]
+    evals: dict[str, np.ndarray]
+    run_dir: Path | None
+    policy: Callable[[Any], np.ndarray]
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.state.iteration) * self.config.batch_size
+
+
+def deterministic_policy(trainer: Trainer, state: TrainState) -> Callable[[Any], np.ndarray]:
+    """Binds the final parameters and normaliser into a jitted ``policy(obs) -> action``."""
+    apply = jax.jit(make_policy(trainer.networks, trainer.config.normalize_observations))
+    params, stats = state.params["policy"], state.obs_stats
+
+    def policy(obs: Any) -> np.ndarray:
+        return np.asarray(apply(params, stats, jnp.asarray(obs, jnp.float32)))
+
+    return policy
+
+
+# --------------------------------------------------------------------------- run directory
+
+
+def _new_run_dir(cfg: TrainConfig) -> Path:
+    name = cfg.run_name or f"{cfg.env}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = Path(cfg.output_dir) / name
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise FileExistsError(
+            f"run directory {run_dir} already holds a run; pass --resume {run_dir} to continue it, "
+            f"or choose another --run-name"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def check_resumable(saved: TrainConfig, cfg: TrainConfig) -> None:
+    """Refuses a resume that changes the shapes of the compiled program."""
+    changed = [f"{k}: {getattr(saved, k)!r} -> {getattr(cfg, k)!r}" for k in STATIC_FIELDS if getattr(saved, k) != getattr(cfg, k)]
+    if changed:
+        raise ValueError(
+            "cannot resume with settings that change the compiled program (" + "; ".join(changed) + "); "
+            "drop those flags to continue the run as it was, or start a new run"
+        )
+
+
+class _MetricsLog:
+    """``metrics.csv`` (one row per iteration) and TensorBoard events."""
+
+    def __init__(self, run_dir: Path, columns: list[str], resume_iteration: int | None):
+        self.path = run_dir / "metrics.csv"
+        self.columns = columns
+        rows: list[dict[str, str]] = []
+        if resume_iteration is not None and self.path.exists():
+            with self.path.open() as f:  # keep the rows up to the checkpoint, drop any after it
+                rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= resume_iteration]
+        self._file = self.path.open("w", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
+        self._writer.writeheader()
+        self._writer.writerows(rows)
+        self._file.flush()
+        from tensorboardX import SummaryWriter
+
+        self._tb = SummaryWriter(str(run_dir / "tb"))
+
+    def write(self, row: Mapping[str, float]) -> None:
+        self._writer.writerow({k: ("" if not math.isfinite(v) else repr(float(v))) if isinstance(v, float) else v for k, v in row.items()})
+        step = int(row["env_steps"])
+        for k, v in row.items():
+            if "/" in k and isinstance(v, float) and math.isfinite(v):
+                self._tb.add_scalar(k, v, step)
+
+    def flush(self) -> None:
+        self._file.flush()
+        self._tb.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        self._tb.close()
+
+
+def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
+    """Reads ``metrics.csv`` into float arrays (missing values as NaN)."""
+    with (Path(run_dir) / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def _finite_check(metrics: Mapping[str, np.ndarray], first_iteration: int) -> str | None:
+    for k in ("train/loss", "train/grad_norm", "train/param_norm"):
+        bad = ~np.isfinite(metrics[k])
+        if bad.any():
+            return f"{k} became non-finite at iteration {first_iteration + int(np.argmax(bad)) + 1}"
+    return None
+
+
+def _evals_from_metrics(metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    keep = np.isfinite(metrics.get("eval/return", np.array([])))
+    out = {"env_steps": metrics["env_steps"][keep]} if keep.any() else {"env_steps": np.array([])}
+    for k in ("return", "return_std", "length"):
+        out[k] = metrics[f"eval/{k}"][keep] if keep.any() else np.array([])
+    return out
+
+
+def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
+    """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
+
+    ``progress_fn(env_steps, metrics)`` is called after every compiled chunk
+    with the chunk's last iteration's metrics (``train/``, ``episode/``,
+    ``env/`` prefixes) and, when one ran, the evaluation (``eval/``).
+    """
+    resume_dir = Path(cfg.resume) if cfg.resume else None
+    if resume_dir is not None:
+        if not (resume_dir / "config.json").exists():
+            raise FileNotFoundError(f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train")
+        check_resumable(TrainConfig.load(resume_dir / "config.json"), cfg)
+        run_dir: Path | None = resume_dir
+    else:
+        run_dir = _new_run_dir(cfg) if cfg.output_dir is not None else None
+
+    trainer = make_train(cfg)
+    checkpointer = Checkpointer(run_dir / "checkpoints") if run_dir is not None else None
+
+    t_setup = time.perf_counter()
+    key = jax.random.PRNGKey(cfg.seed)
+    init_key, eval_key = jax.random.split(key)
+    if resume_dir is not None:
+        assert checkpointer is not None
+        template = jax.eval_shape(trainer.init, init_key)
+        state = checkpointer.restore(template)
+        state = state.replace(hparams=Hyperparams.from_config(cfg))  # new values of traced settings apply
+        log(f"resumed {resume_dir} at iteration {int(state.iteration)} ({int(state.iteration) * cfg.batch_size:,} env steps)")
+    else:
+        state = jax.jit(trainer.init)(init_key)
+    if run_dir is not None:
+        (run_dir / "config.json").write_text(cfg.to_json())
+
+    t0 = time.perf_counter()
+    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    evaluator = make_evaluator(trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length)
+    t0 = time.perf_counter()
+    evaluate = jax.jit(evaluator).lower(state.params["policy"], state.obs_stats, eval_key).compile()
+    eval_compile_s = time.perf_counter() - t0
+    log(f"{cfg.env}: compiled the training chunk in {compile_s:.1f}s and the evaluator in {eval_compile_s:.1f}s "
+        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk)")
+
+    start_iteration = int(state.iteration)
+    columns = ["iteration", "env_steps", "wall_s", *trainer.metric_names, "eval/return", "eval/return_std", "eval/length"]
+    logger = _MetricsLog(run_dir, columns, start_iteration if resume_dir else None) if run_dir is not None else None
+    history: dict[str, list[float]] = {k: [] for k in columns}
+
+    def do_eval(st: TrainState) -> dict[str, float]:
+        nonlocal eval_key
+        eval_key, k = jax.random.split(eval_key)
+        res = jax.device_get(evaluate(st.params["policy"], st.obs_stats, k))
+        return {"eval/return": float(np.mean(res.returns)), "eval/return_std": float(np.std(res.returns)), "eval/length": float(np.mean(res.lengths))}
+
+    def save(st: TrainState) -> None:
+        if checkpointer is not None:
+            checkpointer.save(int(st.iteration), st)
+
+    remaining = max(0, math.ceil((cfg.num_iterations - start_iteration) / cfg.iterations_per_chunk))
+    first_eval = do_eval(state) if remaining else {}
+    if first_eval:
+        log(f"evaluation at {start_iteration * cfg.batch_size:,} env steps: return {first_eval['eval/return']:.2f}")
+    evals_done = [first_eval] if first_eval else []
+
+    def record(row: dict[str, Any]) -> None:
+        for k in columns:
+            history[k].append(float(row.get(k, math.nan)))
+        if logger is not None:
+            logger.write(row)
+
+    if first_eval and resume_dir is None:  # the starting point, as a row of its own
+        record({"iteration": start_iteration, "env_steps": start_iteration * cfg.batch_size, "wall_s": 0.0, **first_eval})
+    bar = None
+    if cfg.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=remaining * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env)
+    wall0 = time.perf_counter()
+    last_saved = start_iteration if resume_dir else -1
+    last_episode_return = math.nan
+    try:
+        for c in range(remaining):
+            it0 = int(state.iteration)
+            state, metrics = chunk(state)
+            metrics = jax.device_get(metrics)
+            problem = _finite_check(metrics, it0)
+            if problem:
+                saved = f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact" if checkpointer and last_saved >= 0 else "nothing was saved"
+                raise TrainingDiverged(f"training stopped: {problem}; {saved}. Try a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1.")
+            is_last = c == remaining - 1
+            ev = do_eval(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
+            if ev:
+                evals_done.append(ev)
+            wall = time.perf_counter() - wall0
+            n = cfg.iterations_per_chunk
+            for i in range(n):
+                row: dict[str, Any] = {"iteration": it0 + i + 1, "env_steps": (it0 + i + 1) * cfg.batch_size, "wall_s": wall}
+                row.update({k: float(v[i]) for k, v in metrics.items()})
+                if row["episode/count"] == 0:  # no episode ended in this iteration
+                    for k in ("episode/return", "episode/length"):
+                        row[k] = math.nan
+                row.update(ev if i == n - 1 else {k: math.nan for k in ("eval/return", "eval/return_std", "eval/length")})
+                record(row)
+            if logger is not None:
+                logger.flush()
+            finished = np.asarray(metrics["episode/count"]) > 0
+            if finished.any():
+                last_episode_return = float(np.asarray(metrics["episode/return"])[finished][-1])
+            iteration = int(state.iteration)
+            if cfg.checkpoint_every and (iteration // cfg.checkpoint_every) > (max(last_saved, 0) // cfg.checkpoint_every) and not is_last:
+                save(state)
+                last_saved = iteration
+            if bar is not None:
+                bar.update(cfg.steps_per_chunk)
+                post = {"steps/s": f"{(iteration - start_iteration) * cfg.batch_size / max(wall, 1e-9):,.0f}", "return": f"{last_episode_return:.1f}"}
+                if ev:
+                    post["eval"] = f"{ev['eval/return']:.1f}"
+                bar.set_postfix(post, refresh=False)
+            if progress_fn is not None:
+                last = {k: float(v[-1]) for k, v in metrics.items()}
+                progress_fn(iteration * cfg.batch_size, {**last, **ev})
+        save(state)
+    except KeyboardInterrupt:
+        jax.block_until_ready(state)
+        if all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
+            save(state)
+            log(f"\ninterrupted: saved iteration {int(state.iteration)}; continue with --resume {run_dir}")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        if logger is not None:
+            logger.close()
+        if checkpointer is not None:
+            checkpointer.close()
+
+    wall = time.perf_counter() - wall0
+    steps = (int(state.iteration) - start_iteration) * cfg.batch_size
+    metrics_out = read_metrics(run_dir) if run_dir is not None else {k: np.asarray(v) for k, v in history.items()}
+    if evals_done and len(evals_done) > 1:
+        log(f"first evaluation return {evals_done[0]['eval/return']:.2f} -> last {evals_done[-1]['eval/return']:.2f} "
+            f"({steps:,} env steps in {wall:.0f}s, {steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)")
+    return TrainResult(cfg, state, metrics_out, _evals_from_metrics(metrics_out), run_dir, deterministic_policy(trainer, state))
+
+
+def load(run_dir: str | Path) -> TrainResult:
+    """The latest checkpoint of a run directory, as a :class:`TrainResult`."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (config.json is missing)")
+    cfg = TrainConfig.load(run_dir / "config.json")
+    trainer = make_train(cfg)
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.seed))
+    checkpointer = Checkpointer(run_dir / "checkpoints")
+    try:
+        state = checkpointer.restore(template)
+    finally:
+        checkpointer.close()
+    metrics = read_metrics(run_dir) if (run_dir / "metrics.csv").exists() else {}
+    evals = _evals_from_metrics(metrics) if metrics else {}
+    return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state))
+
+
+__all__ = ["CheckpointError", "TrainResult", "TrainingDiverged", "load", "read_metrics", "run"]

@@ -1,0 +1,102 @@
+"""Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...]``.
+
+Defaults come from the task's preset (``ppo_jax.config.PRESETS``), or, with
+``--resume RUN_DIR``, from that run's saved ``config.json``; flags override
+them. Run with ``--help`` for every flag.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import types
+from collections.abc import Sequence
+from pathlib import Path
+
+import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
+
+
+def _flag_value(argv: Sequence[str], flag: str) -> str | None:
+    """The value given to ``flag`` (``--flag V`` or ``--flag=V``), last one wins."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, at ``$PPO_JAX_CACHE`` or ``~/.cache/ppo_jax/xla``."""
+    import jax
+
+    path = os.environ.get("PPO_JAX_CACHE", str(Path.home() / ".cache" / "ppo_jax" / "xla"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def parse(argv: Sequence[str]):
+    """Builds the :class:`TrainConfig` the command line asks for (raises ``ValueError``)."""
+    import tyro
+
+    from ppo_jax.config import TrainConfig, deferred_validation, preset
+
+    resume = _flag_value(argv, "--resume")
+    if resume:
+        cfg_path = Path(resume) / "config.json"
+        if not cfg_path.exists():
+            raise FileNotFoundError(f"--resume {resume}: no run there ({cfg_path} is missing); pass a run directory made by ppo_jax.train")
+        base = TrainConfig.load(cfg_path)
+        env = _flag_value(argv, "--env")
+        if env and env != base.env:
+            raise ValueError(f"--env {env} differs from the resumed run's task {base.env!r}; drop --env to continue it")
+    else:
+        base = preset(_flag_value(argv, "--env") or TrainConfig.env)
+    with deferred_validation():
+        cfg = tyro.cli(TrainConfig, default=base, args=list(argv), description=__doc__, config=(tyro.conf.FlagConversionOff,))
+    return cfg.replace()  # validates
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    from ppo_jax.checkpoint import CheckpointError
+    from ppo_jax.runner import TrainingDiverged, run
+
+    try:
+        cfg = parse(argv)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    enable_compilation_cache()
+    try:
+        result = run(cfg)
+    except (ValueError, FileNotFoundError, FileExistsError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    if result.run_dir is not None:
+        print(f"run directory: {result.run_dir}")
+    return 0
+
+
+class _TrainModule(types.ModuleType):
+    """``ppo_jax.train`` is both this module (``python -m ppo_jax.train``) and the
+    API function ``ppo_jax.train(config, progress_fn=None)``: importing the module
+    rebinds the package attribute to it, so the module itself must be callable."""
+
+    def __call__(self, config, progress_fn=None):
+        from ppo_jax.runner import run
+
+        return run(config, progress_fn)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+else:
+    sys.modules[__name__].__class__ = _TrainModule

@@ -1,0 +1,65 @@
+"""The command line in a subprocess: a tiny run, resume, and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ppo_jax.runner import read_metrics
+
+TINY = ["--env", "pointmass", "--num-envs", "8", "--unroll-length", "8", "--num-minibatches", "2",
+        "--update-epochs", "1", "--iterations-per-chunk", "2", "--num-eval-envs", "4", "--progress", "False"]
+
+
+def cli(args, env, timeout=300):
+    return subprocess.run([sys.executable, "-m", "ppo_jax.train", *args], capture_output=True, text=True, env=env,
+                          timeout=timeout)
+
+
+def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env):
+    out = cli([*TINY, "--total-timesteps", "128", "--output-dir", str(tmp_path), "--run-name", "tiny"], subprocess_env)
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "tiny"
+    assert "first evaluation return" in out.stdout
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["num_envs"] == 8 and cfg["env"] == "pointmass"
+    m = read_metrics(run)
+    np.testing.assert_array_equal(m["iteration"], np.arange(0, 3))  # start row + 2 iterations
+    assert np.all(np.isfinite(m["train/loss"][1:]))
+    assert list((run / "tb").iterdir()), "no TensorBoard events"
+    assert (run / "checkpoints" / "2").is_dir()
+
+    out = cli(["--resume", str(run), "--total-timesteps", "256"], subprocess_env)
+    assert out.returncode == 0, out.stderr
+    assert "resumed" in out.stdout
+    np.testing.assert_array_equal(read_metrics(run)["iteration"], np.arange(0, 5))
+    assert (run / "checkpoints" / "4").is_dir()
+
+
+@pytest.mark.parametrize(
+    "args,pattern",
+    [
+        (["--env", "nosuchtask"], "available: .*halfcheetah"),
+        (["--env", "pointmass", "--num-envs", "10", "--unroll-length", "3", "--num-minibatches", "4"],
+         "not divisible by num_minibatches=4; try"),
+        (["--resume", "/nonexistent/run"], "no run there"),
+        (["--env", "pointmass", "--gamma", "2"], r"gamma=2.0 must be in \[0, 1\]"),
+    ],
+)
+def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, subprocess_env):
+    out = cli(args, subprocess_env, timeout=120)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert pytest.importorskip("re").search(pattern, out.stderr), out.stderr
+
+
+def test_existing_run_directory_is_not_overwritten(tmp_path, subprocess_env):
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "metrics.csv").write_text("precious")
+    out = cli([*TINY, "--total-timesteps", "64", "--output-dir", str(tmp_path), "--run-name", "taken"], subprocess_env)
+    assert out.returncode == 2 and "--resume" in out.stderr and "Traceback" not in out.stderr
+    assert (tmp_path / "taken" / "metrics.csv").read_text() == "precious"

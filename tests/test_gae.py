@@ -1,0 +1,53 @@
+"""GAE against a plain Python loop over random rollouts."""
+
+import jax
+import numpy as np
+import pytest
+
+from ppo_jax.gae import compute_gae
+
+
+def loop_gae(rewards, values, next_values, terminated, truncated, gamma, lam):
+    """The textbook recursion, one environment and one step at a time."""
+    T, B = rewards.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        running = 0.0
+        for t in reversed(range(T)):
+            bootstrap = 0.0 if terminated[t, b] else next_values[t, b]
+            delta = rewards[t, b] + gamma * bootstrap - values[t, b]
+            if terminated[t, b] or truncated[t, b] or t == T - 1:
+                running = delta
+            else:
+                running = delta + gamma * lam * running
+            adv[t, b] = running
+    return adv, adv + values
+
+
+@pytest.mark.parametrize("gamma,lam", [(0.99, 0.95), (0.9, 1.0), (1.0, 0.0)])
+def test_matches_python_loop(gamma, lam):
+    rng = np.random.default_rng(0)
+    T, B = 37, 6
+    rewards = rng.normal(size=(T, B)).astype(np.float32)
+    values = rng.normal(size=(T, B)).astype(np.float32)
+    next_values = rng.normal(size=(T, B)).astype(np.float32)
+    terminated = rng.random((T, B)) < 0.1
+    truncated = (rng.random((T, B)) < 0.1) & ~terminated
+    truncated[5, 0] = terminated[5, 0] = True  # both on one step: termination wins
+    adv, ret = jax.jit(compute_gae)(rewards, values, next_values, terminated, truncated, gamma, lam)
+    ref_adv, ref_ret = loop_gae(rewards, values, next_values, terminated, truncated, gamma, lam)
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ref_ret, rtol=1e-5, atol=1e-5)
+
+
+def test_truncation_bootstraps_and_termination_does_not():
+    # One env, two steps; step 0 ends an episode.
+    r = np.array([[1.0], [1.0]], np.float32)
+    v = np.zeros((2, 1), np.float32)
+    nv = np.array([[10.0], [0.0]], np.float32)
+    cut = np.array([[True], [False]])
+    no = np.zeros((2, 1), bool)
+    adv_trunc, _ = compute_gae(r, v, nv, no, cut, 0.5, 1.0)
+    adv_term, _ = compute_gae(r, v, nv, cut, no, 0.5, 1.0)
+    assert float(adv_trunc[0, 0]) == pytest.approx(1.0 + 0.5 * 10.0)  # bootstraps from the final obs
+    assert float(adv_term[0, 0]) == pytest.approx(1.0)  # no bootstrap, nothing from step 1

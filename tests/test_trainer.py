@@ -1,0 +1,142 @@
+"""The compiled trainer on the pure-JAX PointMass task: compile once, determinism,
+resume, traced hyperparameters, early stop, divergence handling, learning."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ppo_jax
+from ppo_jax import TrainConfig
+from ppo_jax.algos.ppo import make_train
+
+SMALL = dict(env="pointmass", num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2,
+             iterations_per_chunk=3, num_eval_envs=8, progress=False, output_dir=None)
+
+
+def small(**kw) -> TrainConfig:
+    return TrainConfig(**{**SMALL, **kw})
+
+
+def leaves_equal(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return make_train(small())
+
+
+def test_chunk_compiles_once(trainer):
+    traces = []
+
+    def chunk(state):
+        traces.append(1)
+        return trainer.chunk(state)
+
+    step = jax.jit(chunk, donate_argnums=0)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    state, m1 = step(state)
+    state, m2 = step(state)
+    jax.block_until_ready(m2)
+    assert len(traces) == 1
+    assert int(state.iteration) == 2 * trainer.config.iterations_per_chunk
+    assert m1["train/loss"].shape == (trainer.config.iterations_per_chunk,)
+
+
+def test_same_seed_same_parameters_and_other_seed_differs(trainer):
+    step = jax.jit(trainer.chunk)
+
+    def params(seed):
+        state, _ = step(jax.jit(trainer.init)(jax.random.PRNGKey(seed)))
+        return jax.device_get(state.params)
+
+    a, b, c = params(0), params(0), params(1)
+    assert leaves_equal(a, b)
+    assert not leaves_equal(a, c)
+
+
+def test_hyperparameters_are_traced_not_compiled_in(trainer):
+    traces = []
+
+    def chunk(state):
+        traces.append(1)
+        return trainer.chunk(state)
+
+    step = jax.jit(chunk)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    base, _ = step(state)
+    hp = state.hparams.replace(learning_rate=jnp.float32(1e-2), clip_eps=jnp.float32(0.1), gamma=jnp.float32(0.9))
+    other, _ = step(state.replace(hparams=hp))
+    assert len(traces) == 1
+    assert not leaves_equal(base.params, other.params)
+
+
+def test_vmap_over_seeds_matches_separate_runs(trainer):
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    batched, _ = jax.jit(jax.vmap(trainer.chunk))(jax.vmap(trainer.init)(keys))
+    for i in range(2):
+        single, _ = jax.jit(trainer.chunk)(jax.jit(trainer.init)(keys[i]))
+        for x, y in zip(jax.tree.leaves(single.params), jax.tree.leaves(batched.params), strict=True):
+            np.testing.assert_allclose(x, y[i], rtol=1e-4, atol=1e-5)
+
+
+def test_target_kl_stops_the_epochs():
+    epochs, mbs = 4, 2
+    free = make_train(small(update_epochs=epochs, num_minibatches=mbs))
+    capped = make_train(small(update_epochs=epochs, num_minibatches=mbs, target_kl=1e-9, learning_rate=1e-2))
+    _, m_free = jax.jit(free.chunk)(jax.jit(free.init)(jax.random.PRNGKey(0)))
+    _, m_capped = jax.jit(capped.chunk)(jax.jit(capped.init)(jax.random.PRNGKey(0)))
+    np.testing.assert_array_equal(m_free["train/minibatch_updates"], epochs * mbs)
+    np.testing.assert_array_equal(m_capped["train/minibatch_updates"], mbs)  # one epoch, then stop
+
+
+def test_resume_equals_straight_training(tmp_path):
+    chunk_steps = small().steps_per_chunk
+    straight = ppo_jax.train(small(total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="straight"))
+    first = ppo_jax.train(small(total_timesteps=chunk_steps, output_dir=str(tmp_path), run_name="split"))
+    assert int(first.state.iteration) == 3
+    resumed = ppo_jax.train(small(total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="split",
+                                  resume=str(tmp_path / "split")))
+    assert int(resumed.state.iteration) == int(straight.state.iteration) == 6
+    assert leaves_equal(jax.device_get(straight.state), jax.device_get(resumed.state))
+    np.testing.assert_array_equal(resumed.metrics["iteration"], np.arange(0, 7))  # one row per iteration, no gaps
+    loaded = ppo_jax.load(tmp_path / "split")
+    assert leaves_equal(jax.device_get(loaded.state.params), jax.device_get(resumed.state.params))
+    obs = np.zeros((3, 4), np.float32)
+    np.testing.assert_allclose(loaded.policy(obs), resumed.policy(obs))
+
+
+def test_resume_refuses_changed_shapes(tmp_path):
+    ppo_jax.train(small(output_dir=str(tmp_path), run_name="r", total_timesteps=1))
+    with pytest.raises(ValueError, match=r"num_envs: 16 -> 32"):
+        ppo_jax.train(small(output_dir=str(tmp_path), run_name="r", num_envs=32, resume=str(tmp_path / "r")))
+
+
+def test_divergence_stops_with_message_and_keeps_last_checkpoint(tmp_path):
+    good = ppo_jax.train(small(output_dir=str(tmp_path), run_name="d", total_timesteps=1))
+    with pytest.raises(ppo_jax.TrainingDiverged, match=r"non-finite .* last good checkpoint \(iteration 3\)"):
+        ppo_jax.train(small(output_dir=str(tmp_path), run_name="d", total_timesteps=10 * small().steps_per_chunk,
+                            learning_rate=1e30, resume=str(tmp_path / "d")))
+    kept = ppo_jax.load(tmp_path / "d")
+    assert int(kept.state.iteration) == 3
+    assert leaves_equal(jax.device_get(kept.state.params), jax.device_get(good.state.params))
+
+
+def test_policy_maps_observations_into_the_action_box():
+    result = ppo_jax.train(small(total_timesteps=1))
+    actions = result.policy(np.random.default_rng(0).normal(size=(10, 4)) * 100)
+    assert actions.shape == (10, 2) and np.all(np.abs(actions) <= 1.0)
+    assert result.policy(np.zeros(4)).shape == (2,)
+
+
+def test_learns_pointmass():
+    """A random policy scores ~22 per episode; the preset must reach 75 within its budget."""
+    cfg = ppo_jax.preset("pointmass", output_dir=None, progress=False)
+    result = ppo_jax.train(cfg)
+    returns = result.evals["return"]
+    assert returns[0] < 40
+    assert returns[-1] >= 75, returns
+    assert result.env_steps >= cfg.total_timesteps

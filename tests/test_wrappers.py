@@ -1,0 +1,104 @@
+"""Wrapper semantics on a tiny inline env whose observation is its own step counter."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.base import Env, State
+
+LIMIT = 5
+
+
+class Counter(Env):
+    """obs = [steps since reset, step at which it terminates]; reward = the action."""
+
+    episode_length = LIMIT
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    def reset(self, key):
+        term_at = jax.random.randint(key, (), 2, 9).astype(jnp.float32)  # > LIMIT: truncation comes first
+        obs = jnp.stack([jnp.float32(0.0), term_at])
+        return State(obs, obs, jnp.float32(0.0), jnp.bool_(False), {"reward_action": jnp.float32(0.0)}, key)
+
+    def step(self, state, action):
+        obs = state.obs.at[0].add(1.0)
+        return state.replace(physics=obs, obs=obs, reward=action[0], terminated=obs[0] >= obs[1],
+                             metrics={"reward_action": action[0]})
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    num_envs, steps = 16, 40
+    env = envs.wrap_for_training(Counter(), num_envs)
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (steps, num_envs, 1))
+
+    def body(s, a):
+        s2 = env.step(s, a)
+        return s2, (s.obs, s2.obs, s2.final_obs, s2.reward, s2.terminated, s2.truncated,
+                    s2.completed, s2.completed_return, s2.completed_length, s2.metrics["reward_action"])
+
+    _, out = jax.jit(lambda k: jax.lax.scan(body, env.reset(k), actions))(jax.random.PRNGKey(0))
+    return [np.asarray(x) for x in out] + [np.asarray(actions)[..., 0]]
+
+
+def test_final_observation_is_kept_and_next_episode_starts_fresh(trajectory):
+    prev, obs, final, *_ = trajectory
+    np.testing.assert_array_equal(final[..., 0], prev[..., 0] + 1)  # the step really happened
+    done = trajectory[4] | trajectory[5]
+    np.testing.assert_array_equal(obs[..., 0][done], 0.0)  # reset observation after an ending
+    np.testing.assert_array_equal(obs[~done], final[~done])  # otherwise obs is the step's obs
+    assert done.sum() > 20
+
+
+def test_truncation_and_termination_flags(trajectory):
+    _, _, final, _, terminated, truncated, *_ = trajectory
+    np.testing.assert_array_equal(terminated, final[..., 0] >= final[..., 1])
+    np.testing.assert_array_equal(truncated, final[..., 0] >= LIMIT)
+    assert truncated.any() and terminated.any() and (truncated & ~terminated).any()
+    assert final[..., 0].max() == LIMIT  # no episode outlives the limit
+
+
+def test_resets_draw_new_initial_states(trajectory):
+    obs, done = trajectory[1], trajectory[4] | trajectory[5]
+    assert len(np.unique(obs[..., 1][done])) > 3
+
+
+def test_episode_statistics(trajectory):
+    _, _, final, reward, terminated, truncated, completed, ret, length, metric, actions = trajectory
+    np.testing.assert_allclose(reward, actions)
+    np.testing.assert_allclose(metric, actions)
+    done = terminated | truncated
+    np.testing.assert_array_equal(completed, done)
+    for b in range(reward.shape[1]):
+        running = 0.0
+        for t in range(reward.shape[0]):
+            running += reward[t, b]
+            if done[t, b]:
+                assert ret[t, b] == pytest.approx(running, rel=1e-5)
+                assert length[t, b] == final[t, b, 0]
+                running = 0.0
+            else:
+                assert ret[t, b] == 0.0 and length[t, b] == 0
+
+
+def test_eval_wrapper_truncates_without_reset():
+    env = envs.wrap_for_eval(Counter(), 3, episode_length=2)
+    s = env.reset(jax.random.PRNGKey(0))
+    s = env.step(s, jnp.zeros((3, 1)))
+    assert not s.truncated.any()
+    s = env.step(s, jnp.zeros((3, 1)))
+    assert s.truncated.all()
+    np.testing.assert_array_equal(s.obs[:, 0], 2.0)
+
+
+def test_registry_errors_list_what_exists():
+    with pytest.raises(ValueError, match="available tasks: .*halfcheetah.*pointmass"):
+        envs.make("no-such-task")
+    with pytest.raises(ValueError, match="has no option bogus; its options are: dt"):
+        envs.make("pointmass", bogus=1)
+    assert {"halfcheetah", "hopper", "reacher", "humanoid", "humanoidstandup", "pointmass"} <= set(envs.names())
