@@ -1,0 +1,54 @@
+"""MJX tasks: the env contract for every registered MuJoCo task, and a training smoke run."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+import ppo_jax
+
+MJX_TASKS = [n for n in envs.names() if n != "pointmass"]
+OBS_SIZES = {"halfcheetah": 17, "hopper": 11, "reacher": 10, "humanoid": 348, "humanoidstandup": 348}
+ACTION_SIZES = {"halfcheetah": 6, "hopper": 3, "reacher": 2, "humanoid": 17, "humanoidstandup": 17}
+
+
+@pytest.mark.parametrize("name", MJX_TASKS)
+def test_env_contract(name):
+    env = envs.make(name)
+    assert env.observation_size == OBS_SIZES[name]  # Gymnasium v5 sizes
+    assert env.action_size == ACTION_SIZES[name] == env.action_low.shape[0] == env.action_high.shape[0]
+    batch = envs.wrap_for_eval(env, 2)
+
+    def run(key):
+        s0 = batch.reset(key)
+        action = jax.random.uniform(key, (2, env.action_size), minval=env.action_low, maxval=env.action_high)
+        s1 = batch.step(s0, action)
+        s2 = batch.step(s1, action)
+        return s0, s1, s2
+
+    s0, s1, s2 = jax.jit(run)(jax.random.PRNGKey(0))
+    assert s0.obs.shape == (2, env.observation_size) and s0.obs.dtype == jnp.float32
+    assert set(s0.metrics) == set(s1.metrics) and s1.metrics, "reset and step report the same metrics"
+    for s in (s0, s1, s2):
+        assert np.all(np.isfinite(s.obs)) and np.all(np.isfinite(s.reward))
+        assert s.reward.shape == (2,) and s.terminated.dtype == jnp.bool_
+    assert not np.allclose(s0.obs, s2.obs), "stepping changes the observation"
+    assert not np.allclose(s0.obs[0], s0.obs[1]), "reset noise differs between environments"
+
+
+def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
+    cfg = ppo_jax.TrainConfig(
+        env="halfcheetah", num_envs=8, unroll_length=8, num_minibatches=2, update_epochs=2,
+        iterations_per_chunk=2, total_timesteps=256, num_eval_envs=2, episode_length=20,
+        output_dir=None, progress=False,
+    )
+    result = ppo_jax.train(cfg)
+    assert int(result.state.iteration) == 4
+    for k, v in result.metrics.items():
+        if k.startswith(("train/", "env/", "rollout/")):
+            assert np.all(np.isfinite(v[1:])), k
+    assert np.all(np.isfinite(result.evals["return"])) and len(result.evals["return"]) == 2
+    assert result.metrics["episode/count"][1:].sum() == 8  # 32 steps per env: one 20-step episode each
