@@ -73,4 +73,14 @@ def make(name: str, **overrides: Any) -> Env:
     return get_class(name)(**overrides)
 
 
-__all__ = ["Env", "State", "check_options", "get_class", "make", "names", "register", "wrap_for_eval", "wrap_for_training"]
+__all__ = [
+    "Env",
+    "State",
+    "check_options",
+    "get_class",
+    "make",
+    "names",
+    "register",
+    "wrap_for_eval",
+    "wrap_for_training",
+]

@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
 from envs.base import State
-from envs.mujoco import MjxEnv
+from envs.mujoco import MjxEnv, mjx
 
 
 class HalfCheetah(MjxEnv):

@@ -15,6 +15,8 @@ tasks that observe it call :meth:`MjxEnv._rne_postconstraint`.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 
 import gymnasium
@@ -22,7 +24,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# MJX prints "Failed to import warp" to stdout when its optional GPU backend is
+# absent; the JAX implementation is what runs here, so keep the message out of logs.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from envs.base import Env
 

@@ -46,7 +46,7 @@ class TrainConfig:
     """PPO on a batched task; every field is a command-line flag of ``ppo_jax.train``."""
 
     # ---- task
-    env: str = "reacher"
+    env: str = "halfcheetah"
     """Task name (see ``envs.names()``)."""
     env_kwargs: dict[str, int | float | str] = field(default_factory=dict)
     """Overrides of the task's constructor options, e.g. ``{"iterations": 2}``."""
@@ -227,7 +227,15 @@ def _validate(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(msg)
 
-    for name in ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "iterations_per_chunk", "num_eval_envs", "total_timesteps"):
+    for name in (
+        "num_envs",
+        "unroll_length",
+        "num_minibatches",
+        "update_epochs",
+        "iterations_per_chunk",
+        "num_eval_envs",
+        "total_timesteps",
+    ):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
     for name in ("eval_every", "checkpoint_every"):
@@ -252,10 +260,15 @@ def _validate(c: TrainConfig) -> None:
     need(c.adam_eps > 0, f"adam_eps={c.adam_eps} must be > 0, e.g. 1e-5")
     for name in ("policy_hidden", "value_hidden"):
         sizes = getattr(c, name)
-        need(all(isinstance(s, int) and s >= 1 for s in sizes), f"{name}={sizes!r} must be positive layer widths, e.g. (64, 64)")
+        need(
+            all(isinstance(s, int) and s >= 1 for s in sizes),
+            f"{name}={sizes!r} must be positive layer widths, e.g. (64, 64)",
+        )
     need(c.episode_length is None or c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1 or None")
-    need(c.minibatch_size >= 2 or not c.normalize_advantages,
-         f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}")
+    need(
+        c.minibatch_size >= 2 or not c.normalize_advantages,
+        f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}",
+    )
     # The registry lists the tasks; import lazily so config stays cheap.
     import envs
 
@@ -266,28 +279,66 @@ def _validate(c: TrainConfig) -> None:
 #: Per-task hyperparameters that train well on a 2-core CPU (see README, Results).
 PRESETS: dict[str, dict[str, Any]] = {
     "pointmass": dict(
-        total_timesteps=200_000, num_envs=64, unroll_length=32, num_minibatches=4, update_epochs=4,
-        learning_rate=3e-3, iterations_per_chunk=10, num_eval_envs=32,
+        total_timesteps=200_000,
+        num_envs=64,
+        unroll_length=32,
+        num_minibatches=4,
+        update_epochs=4,
+        learning_rate=3e-3,
+        iterations_per_chunk=10,
+        num_eval_envs=32,
     ),
     "reacher": dict(
-        total_timesteps=2_000_000, num_envs=256, unroll_length=50, num_minibatches=8, update_epochs=4,
-        learning_rate=1e-3, iterations_per_chunk=10, gamma=0.95,
+        total_timesteps=2_000_000,
+        num_envs=256,
+        unroll_length=50,
+        num_minibatches=8,
+        update_epochs=4,
+        learning_rate=1e-3,
+        iterations_per_chunk=10,
+        gamma=0.95,
     ),
     "halfcheetah": dict(
-        total_timesteps=3_000_000, num_envs=256, unroll_length=32, num_minibatches=8, update_epochs=4,
-        learning_rate=3e-4, iterations_per_chunk=10,
+        total_timesteps=1_200_000,
+        num_envs=256,
+        unroll_length=32,
+        num_minibatches=8,
+        update_epochs=4,
+        learning_rate=3e-4,
+        iterations_per_chunk=10,
+        eval_every=5,
+        num_eval_envs=16,
     ),
     "hopper": dict(
-        total_timesteps=3_000_000, num_envs=256, unroll_length=32, num_minibatches=8, update_epochs=4,
-        learning_rate=3e-4, iterations_per_chunk=10,
+        total_timesteps=3_000_000,
+        num_envs=256,
+        unroll_length=32,
+        num_minibatches=8,
+        update_epochs=4,
+        learning_rate=3e-4,
+        iterations_per_chunk=10,
     ),
     "humanoid": dict(
-        total_timesteps=10_000_000, num_envs=512, unroll_length=32, num_minibatches=16, update_epochs=4,
-        learning_rate=3e-4, iterations_per_chunk=10, policy_hidden=(256, 256), value_hidden=(256, 256),
+        total_timesteps=10_000_000,
+        num_envs=512,
+        unroll_length=32,
+        num_minibatches=16,
+        update_epochs=4,
+        learning_rate=3e-4,
+        iterations_per_chunk=10,
+        policy_hidden=(256, 256),
+        value_hidden=(256, 256),
     ),
     "humanoidstandup": dict(
-        total_timesteps=10_000_000, num_envs=512, unroll_length=32, num_minibatches=16, update_epochs=4,
-        learning_rate=3e-4, iterations_per_chunk=10, policy_hidden=(256, 256), value_hidden=(256, 256),
+        total_timesteps=10_000_000,
+        num_envs=512,
+        unroll_length=32,
+        num_minibatches=16,
+        update_epochs=4,
+        learning_rate=3e-4,
+        iterations_per_chunk=10,
+        policy_hidden=(256, 256),
+        value_hidden=(256, 256),
         reward_scale=0.01,
     ),
 }

@@ -15,7 +15,9 @@ from ppo_jax.normalize import RunningStats
 from ppo_jax.rollout import observe
 
 
-def make_policy(networks: Networks, normalize_observations: bool) -> Callable[[Any, RunningStats, jax.Array], jax.Array]:
+def make_policy(
+    networks: Networks, normalize_observations: bool
+) -> Callable[[Any, RunningStats, jax.Array], jax.Array]:
     """``policy(policy_params, obs_stats, obs) -> action``: the Gaussian's mean mapped into the action box."""
 
     def policy(policy_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:

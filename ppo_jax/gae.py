@@ -41,7 +41,5 @@ def compute_gae(
         adv = delta + gamma * gae_lambda * goes_on * next_adv
         return adv, adv
 
-    _, advantages = jax.lax.scan(
-        backward, jnp.zeros_like(deltas[0]), (deltas, episode_goes_on), reverse=True
-    )
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, episode_goes_on), reverse=True)
     return advantages, advantages + values

@@ -85,7 +85,11 @@ def _new_run_dir(cfg: TrainConfig) -> Path:
 
 def check_resumable(saved: TrainConfig, cfg: TrainConfig) -> None:
     """Refuses a resume that changes the shapes of the compiled program."""
-    changed = [f"{k}: {getattr(saved, k)!r} -> {getattr(cfg, k)!r}" for k in STATIC_FIELDS if getattr(saved, k) != getattr(cfg, k)]
+    changed = [
+        f"{k}: {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
+        for k in STATIC_FIELDS
+        if getattr(saved, k) != getattr(cfg, k)
+    ]
     if changed:
         raise ValueError(
             "cannot resume with settings that change the compiled program (" + "; ".join(changed) + "); "
@@ -113,7 +117,9 @@ class _MetricsLog:
         self._tb = SummaryWriter(str(run_dir / "tb"))
 
     def write(self, row: Mapping[str, float]) -> None:
-        self._writer.writerow({k: ("" if not math.isfinite(v) else repr(float(v))) if isinstance(v, float) else v for k, v in row.items()})
+        self._writer.writerow(
+            {k: ("" if not math.isfinite(v) else repr(float(v))) if isinstance(v, float) else v for k, v in row.items()}
+        )
         step = int(row["env_steps"])
         for k, v in row.items():
             if "/" in k and isinstance(v, float) and math.isfinite(v):
@@ -166,7 +172,9 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     resume_dir = Path(cfg.resume) if cfg.resume else None
     if resume_dir is not None:
         if not (resume_dir / "config.json").exists():
-            raise FileNotFoundError(f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train")
+            raise FileNotFoundError(
+                f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train"
+            )
         check_resumable(TrainConfig.load(resume_dir / "config.json"), cfg)
         run_dir: Path | None = resume_dir
     else:
@@ -183,7 +191,9 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
         template = jax.eval_shape(trainer.init, init_key)
         state = checkpointer.restore(template)
         state = state.replace(hparams=Hyperparams.from_config(cfg))  # new values of traced settings apply
-        log(f"resumed {resume_dir} at iteration {int(state.iteration)} ({int(state.iteration) * cfg.batch_size:,} env steps)")
+        log(
+            f"resumed {resume_dir} at iteration {int(state.iteration)} ({int(state.iteration) * cfg.batch_size:,} env steps)"
+        )
     else:
         state = jax.jit(trainer.init)(init_key)
     if run_dir is not None:
@@ -192,15 +202,27 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     t0 = time.perf_counter()
     chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
     compile_s = time.perf_counter() - t0
-    evaluator = make_evaluator(trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length)
+    evaluator = make_evaluator(
+        trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length
+    )
     t0 = time.perf_counter()
     evaluate = jax.jit(evaluator).lower(state.params["policy"], state.obs_stats, eval_key).compile()
     eval_compile_s = time.perf_counter() - t0
-    log(f"{cfg.env}: compiled the training chunk in {compile_s:.1f}s and the evaluator in {eval_compile_s:.1f}s "
-        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk)")
+    log(
+        f"{cfg.env}: compiled the training chunk in {compile_s:.1f}s and the evaluator in {eval_compile_s:.1f}s "
+        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk)"
+    )
 
     start_iteration = int(state.iteration)
-    columns = ["iteration", "env_steps", "wall_s", *trainer.metric_names, "eval/return", "eval/return_std", "eval/length"]
+    columns = [
+        "iteration",
+        "env_steps",
+        "wall_s",
+        *trainer.metric_names,
+        "eval/return",
+        "eval/return_std",
+        "eval/length",
+    ]
     logger = _MetricsLog(run_dir, columns, start_iteration if resume_dir else None) if run_dir is not None else None
     history: dict[str, list[float]] = {k: [] for k in columns}
 
@@ -208,7 +230,11 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
         nonlocal eval_key
         eval_key, k = jax.random.split(eval_key)
         res = jax.device_get(evaluate(st.params["policy"], st.obs_stats, k))
-        return {"eval/return": float(np.mean(res.returns)), "eval/return_std": float(np.std(res.returns)), "eval/length": float(np.mean(res.lengths))}
+        return {
+            "eval/return": float(np.mean(res.returns)),
+            "eval/return_std": float(np.std(res.returns)),
+            "eval/length": float(np.mean(res.lengths)),
+        }
 
     def save(st: TrainState) -> None:
         if checkpointer is not None:
@@ -227,12 +253,16 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             logger.write(row)
 
     if first_eval and resume_dir is None:  # the starting point, as a row of its own
-        record({"iteration": start_iteration, "env_steps": start_iteration * cfg.batch_size, "wall_s": 0.0, **first_eval})
+        record(
+            {"iteration": start_iteration, "env_steps": start_iteration * cfg.batch_size, "wall_s": 0.0, **first_eval}
+        )
     bar = None
     if cfg.progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=remaining * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env)
+        bar = tqdm(
+            total=remaining * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env
+        )
     wall0 = time.perf_counter()
     last_saved = start_iteration if resume_dir else -1
     last_episode_return = math.nan
@@ -243,8 +273,14 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             metrics = jax.device_get(metrics)
             problem = _finite_check(metrics, it0)
             if problem:
-                saved = f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact" if checkpointer and last_saved >= 0 else "nothing was saved"
-                raise TrainingDiverged(f"training stopped: {problem}; {saved}. Try a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1.")
+                saved = (
+                    f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact"
+                    if checkpointer and last_saved >= 0
+                    else "nothing was saved"
+                )
+                raise TrainingDiverged(
+                    f"training stopped: {problem}; {saved}. Try a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1."
+                )
             is_last = c == remaining - 1
             ev = do_eval(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
             if ev:
@@ -252,12 +288,18 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             wall = time.perf_counter() - wall0
             n = cfg.iterations_per_chunk
             for i in range(n):
-                row: dict[str, Any] = {"iteration": it0 + i + 1, "env_steps": (it0 + i + 1) * cfg.batch_size, "wall_s": wall}
+                row: dict[str, Any] = {
+                    "iteration": it0 + i + 1,
+                    "env_steps": (it0 + i + 1) * cfg.batch_size,
+                    "wall_s": wall,
+                }
                 row.update({k: float(v[i]) for k, v in metrics.items()})
                 if row["episode/count"] == 0:  # no episode ended in this iteration
                     for k in ("episode/return", "episode/length"):
                         row[k] = math.nan
-                row.update(ev if i == n - 1 else {k: math.nan for k in ("eval/return", "eval/return_std", "eval/length")})
+                row.update(
+                    ev if i == n - 1 else {k: math.nan for k in ("eval/return", "eval/return_std", "eval/length")}
+                )
                 record(row)
             if logger is not None:
                 logger.flush()
@@ -265,12 +307,19 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             if finished.any():
                 last_episode_return = float(np.asarray(metrics["episode/return"])[finished][-1])
             iteration = int(state.iteration)
-            if cfg.checkpoint_every and (iteration // cfg.checkpoint_every) > (max(last_saved, 0) // cfg.checkpoint_every) and not is_last:
+            if (
+                cfg.checkpoint_every
+                and (iteration // cfg.checkpoint_every) > (max(last_saved, 0) // cfg.checkpoint_every)
+                and not is_last
+            ):
                 save(state)
                 last_saved = iteration
             if bar is not None:
                 bar.update(cfg.steps_per_chunk)
-                post = {"steps/s": f"{(iteration - start_iteration) * cfg.batch_size / max(wall, 1e-9):,.0f}", "return": f"{last_episode_return:.1f}"}
+                post = {
+                    "steps/s": f"{(iteration - start_iteration) * cfg.batch_size / max(wall, 1e-9):,.0f}",
+                    "return": f"{last_episode_return:.1f}",
+                }
                 if ev:
                     post["eval"] = f"{ev['eval/return']:.1f}"
                 bar.set_postfix(post, refresh=False)
@@ -296,9 +345,13 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     steps = (int(state.iteration) - start_iteration) * cfg.batch_size
     metrics_out = read_metrics(run_dir) if run_dir is not None else {k: np.asarray(v) for k, v in history.items()}
     if evals_done and len(evals_done) > 1:
-        log(f"first evaluation return {evals_done[0]['eval/return']:.2f} -> last {evals_done[-1]['eval/return']:.2f} "
-            f"({steps:,} env steps in {wall:.0f}s, {steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)")
-    return TrainResult(cfg, state, metrics_out, _evals_from_metrics(metrics_out), run_dir, deterministic_policy(trainer, state))
+        log(
+            f"first evaluation return {evals_done[0]['eval/return']:.2f} -> last {evals_done[-1]['eval/return']:.2f} "
+            f"({steps:,} env steps in {wall:.0f}s, {steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)"
+        )
+    return TrainResult(
+        cfg, state, metrics_out, _evals_from_metrics(metrics_out), run_dir, deterministic_policy(trainer, state)
+    )
 
 
 def load(run_dir: str | Path) -> TrainResult:

@@ -47,7 +47,9 @@ def parse(argv: Sequence[str]):
     if resume:
         cfg_path = Path(resume) / "config.json"
         if not cfg_path.exists():
-            raise FileNotFoundError(f"--resume {resume}: no run there ({cfg_path} is missing); pass a run directory made by ppo_jax.train")
+            raise FileNotFoundError(
+                f"--resume {resume}: no run there ({cfg_path} is missing); pass a run directory made by ppo_jax.train"
+            )
         base = TrainConfig.load(cfg_path)
         env = _flag_value(argv, "--env")
         if env and env != base.env:
@@ -55,7 +57,9 @@ def parse(argv: Sequence[str]):
     else:
         base = preset(_flag_value(argv, "--env") or TrainConfig.env)
     with deferred_validation():
-        cfg = tyro.cli(TrainConfig, default=base, args=list(argv), description=__doc__, config=(tyro.conf.FlagConversionOff,))
+        cfg = tyro.cli(
+            TrainConfig, default=base, args=list(argv), description=__doc__, config=(tyro.conf.FlagConversionOff,)
+        )
     return cfg.replace()  # validates
 
 

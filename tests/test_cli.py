@@ -11,13 +11,30 @@ import pytest
 
 from ppo_jax.runner import read_metrics
 
-TINY = ["--env", "pointmass", "--num-envs", "8", "--unroll-length", "8", "--num-minibatches", "2",
-        "--update-epochs", "1", "--iterations-per-chunk", "2", "--num-eval-envs", "4", "--progress", "False"]
+TINY = [
+    "--env",
+    "pointmass",
+    "--num-envs",
+    "8",
+    "--unroll-length",
+    "8",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "1",
+    "--iterations-per-chunk",
+    "2",
+    "--num-eval-envs",
+    "4",
+    "--progress",
+    "False",
+]
 
 
 def cli(args, env, timeout=300):
-    return subprocess.run([sys.executable, "-m", "ppo_jax.train", *args], capture_output=True, text=True, env=env,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "ppo_jax.train", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
 
 
 def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env):
@@ -44,8 +61,10 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
     "args,pattern",
     [
         (["--env", "nosuchtask"], "available: .*halfcheetah"),
-        (["--env", "pointmass", "--num-envs", "10", "--unroll-length", "3", "--num-minibatches", "4"],
-         "not divisible by num_minibatches=4; try"),
+        (
+            ["--env", "pointmass", "--num-envs", "10", "--unroll-length", "3", "--num-minibatches", "4"],
+            "not divisible by num_minibatches=4; try",
+        ),
         (["--resume", "/nonexistent/run"], "no run there"),
         (["--env", "pointmass", "--gamma", "2"], r"gamma=2.0 must be in \[0, 1\]"),
     ],

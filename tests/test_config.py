@@ -8,7 +8,10 @@ from ppo_jax import PRESETS, TrainConfig, preset
 
 
 def test_indivisible_batch_names_fields_and_a_fix():
-    with pytest.raises(ValueError, match=r"num_envs\*unroll_length=100\*3=300 is not divisible by num_minibatches=7; try num_minibatches=6"):
+    with pytest.raises(
+        ValueError,
+        match=r"num_envs\*unroll_length=100\*3=300 is not divisible by num_minibatches=7; try num_minibatches=6",
+    ):
         TrainConfig(env="pointmass", num_envs=100, unroll_length=3, num_minibatches=7)
 
 
@@ -30,8 +33,15 @@ def test_bad_values(field, value, pattern):
 
 
 def test_json_round_trip_and_derived_sizes():
-    cfg = TrainConfig(env="pointmass", num_envs=32, unroll_length=10, iterations_per_chunk=4, total_timesteps=1000,
-                      policy_hidden=(8, 4), env_kwargs={"dt": 0.05})
+    cfg = TrainConfig(
+        env="pointmass",
+        num_envs=32,
+        unroll_length=10,
+        iterations_per_chunk=4,
+        total_timesteps=1000,
+        policy_hidden=(8, 4),
+        env_kwargs={"dt": 0.05},
+    )
     assert TrainConfig.from_json(cfg.to_json()) == cfg
     assert cfg.batch_size == 320 and cfg.steps_per_chunk == 1280
     assert cfg.num_chunks == 1 and cfg.num_iterations == 4  # rounded up to a whole chunk

@@ -72,7 +72,9 @@ def test_gaussian_density_entropy_and_tanh_jacobian_against_numpy():
     std = np.exp(log_std)
     ref = np.sum(-0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * math.log(2 * math.pi), -1)
     np.testing.assert_allclose(gaussian_log_prob(mean, log_std, u), ref, rtol=1e-5)
-    np.testing.assert_allclose(gaussian_entropy(log_std), np.sum(0.5 * np.log(2 * math.pi * math.e * std**2), -1), rtol=1e-5)
+    np.testing.assert_allclose(
+        gaussian_entropy(log_std), np.sum(0.5 * np.log(2 * math.pi * math.e * std**2), -1), rtol=1e-5
+    )
     np.testing.assert_allclose(squash_log_det(u), np.sum(np.log(1 - np.tanh(u) ** 2), -1), rtol=1e-4, atol=1e-5)
     box = ActionBox.create(np.full(3, -2.0), np.full(3, 4.0), squash=True)
     np.testing.assert_allclose(box.to_env(u), -2.0 + (np.tanh(u) + 1) * 3.0, rtol=1e-5)

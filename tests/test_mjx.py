@@ -41,9 +41,17 @@ def test_env_contract(name):
 
 def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
     cfg = ppo_jax.TrainConfig(
-        env="halfcheetah", num_envs=8, unroll_length=8, num_minibatches=2, update_epochs=2,
-        iterations_per_chunk=2, total_timesteps=256, num_eval_envs=2, episode_length=20,
-        output_dir=None, progress=False,
+        env="halfcheetah",
+        num_envs=8,
+        unroll_length=8,
+        num_minibatches=2,
+        update_epochs=2,
+        iterations_per_chunk=2,
+        total_timesteps=256,
+        num_eval_envs=2,
+        episode_length=20,
+        output_dir=None,
+        progress=False,
     )
     result = ppo_jax.train(cfg)
     assert int(result.state.iteration) == 4
@@ -52,3 +60,13 @@ def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
             assert np.all(np.isfinite(v[1:])), k
     assert np.all(np.isfinite(result.evals["return"])) and len(result.evals["return"]) == 2
     assert result.metrics["episode/count"][1:].sum() == 8  # 32 steps per env: one 20-step episode each
+
+
+@pytest.mark.slow
+def test_halfcheetah_learns_to_run():
+    """The default run's first 400k steps (about 3 minutes): the cheetah must run forward."""
+    cfg = ppo_jax.preset("halfcheetah", total_timesteps=400_000, output_dir=None, progress=False, eval_every=0)
+    result = ppo_jax.train(cfg)
+    returns = result.evals["return"]
+    assert abs(returns[0]) < 50  # the initial mean action barely moves it
+    assert returns[-1] > 300, returns

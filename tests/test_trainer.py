@@ -12,8 +12,17 @@ import ppo_jax
 from ppo_jax import TrainConfig
 from ppo_jax.algos.ppo import make_train
 
-SMALL = dict(env="pointmass", num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2,
-             iterations_per_chunk=3, num_eval_envs=8, progress=False, output_dir=None)
+SMALL = dict(
+    env="pointmass",
+    num_envs=16,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    iterations_per_chunk=3,
+    num_eval_envs=8,
+    progress=False,
+    output_dir=None,
+)
 
 
 def small(**kw) -> TrainConfig:
@@ -98,8 +107,11 @@ def test_resume_equals_straight_training(tmp_path):
     straight = ppo_jax.train(small(total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="straight"))
     first = ppo_jax.train(small(total_timesteps=chunk_steps, output_dir=str(tmp_path), run_name="split"))
     assert int(first.state.iteration) == 3
-    resumed = ppo_jax.train(small(total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="split",
-                                  resume=str(tmp_path / "split")))
+    resumed = ppo_jax.train(
+        small(
+            total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="split", resume=str(tmp_path / "split")
+        )
+    )
     assert int(resumed.state.iteration) == int(straight.state.iteration) == 6
     assert leaves_equal(jax.device_get(straight.state), jax.device_get(resumed.state))
     np.testing.assert_array_equal(resumed.metrics["iteration"], np.arange(0, 7))  # one row per iteration, no gaps
@@ -118,8 +130,15 @@ def test_resume_refuses_changed_shapes(tmp_path):
 def test_divergence_stops_with_message_and_keeps_last_checkpoint(tmp_path):
     good = ppo_jax.train(small(output_dir=str(tmp_path), run_name="d", total_timesteps=1))
     with pytest.raises(ppo_jax.TrainingDiverged, match=r"non-finite .* last good checkpoint \(iteration 3\)"):
-        ppo_jax.train(small(output_dir=str(tmp_path), run_name="d", total_timesteps=10 * small().steps_per_chunk,
-                            learning_rate=1e30, resume=str(tmp_path / "d")))
+        ppo_jax.train(
+            small(
+                output_dir=str(tmp_path),
+                run_name="d",
+                total_timesteps=10 * small().steps_per_chunk,
+                learning_rate=1e30,
+                resume=str(tmp_path / "d"),
+            )
+        )
     kept = ppo_jax.load(tmp_path / "d")
     assert int(kept.state.iteration) == 3
     assert leaves_equal(jax.device_get(kept.state.params), jax.device_get(good.state.params))

@@ -27,8 +27,9 @@ class Counter(Env):
 
     def step(self, state, action):
         obs = state.obs.at[0].add(1.0)
-        return state.replace(physics=obs, obs=obs, reward=action[0], terminated=obs[0] >= obs[1],
-                             metrics={"reward_action": action[0]})
+        return state.replace(
+            physics=obs, obs=obs, reward=action[0], terminated=obs[0] >= obs[1], metrics={"reward_action": action[0]}
+        )
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +40,18 @@ def trajectory():
 
     def body(s, a):
         s2 = env.step(s, a)
-        return s2, (s.obs, s2.obs, s2.final_obs, s2.reward, s2.terminated, s2.truncated,
-                    s2.completed, s2.completed_return, s2.completed_length, s2.metrics["reward_action"])
+        return s2, (
+            s.obs,
+            s2.obs,
+            s2.final_obs,
+            s2.reward,
+            s2.terminated,
+            s2.truncated,
+            s2.completed,
+            s2.completed_return,
+            s2.completed_length,
+            s2.metrics["reward_action"],
+        )
 
     _, out = jax.jit(lambda k: jax.lax.scan(body, env.reset(k), actions))(jax.random.PRNGKey(0))
     return [np.asarray(x) for x in out] + [np.asarray(actions)[..., 0]]

@@ -213,7 +213,9 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
             tr.reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
         )
         flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
-        batch = Batch(flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(values), flat(advantages), flat(returns))
+        batch = Batch(
+            flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(values), flat(advantages), flat(returns)
+        )
 
         lr = current_learning_rate(hp, state.iteration)
         params, opt_state, train_metrics = update(state, batch, lr, update_key)
@@ -241,4 +243,3 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
 
     names = tuple(sorted(jax.eval_shape(iteration, jax.eval_shape(init, jax.random.PRNGKey(0)))[1]))
     return Trainer(cfg, env, networks, init, iteration, chunk, names)
-
