@@ -151,11 +151,29 @@ def test_policy_maps_observations_into_the_action_box():
     assert result.policy(np.zeros(4)).shape == (2,)
 
 
-def test_learns_pointmass():
+@pytest.mark.parametrize(
+    "variant",
+    [{}, {"squash": True, "state_dependent_std": True, "clip_value": True, "anneal_lr": True}],
+    ids=["default", "squash-statestd-clipvalue-anneal"],
+)
+def test_learns_pointmass(variant):
     """A random policy scores ~22 per episode; the preset must reach 75 within its budget."""
-    cfg = ppo_jax.preset("pointmass", output_dir=None, progress=False)
+    cfg = ppo_jax.preset("pointmass", output_dir=None, progress=False, **variant)
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]
     assert returns[0] < 40
     assert returns[-1] >= 75, returns
     assert result.env_steps >= cfg.total_timesteps
+
+
+def test_learning_rate_anneals_linearly_to_zero():
+    cfg = small(anneal_lr=True, learning_rate=1e-3, total_timesteps=2 * small().steps_per_chunk)
+    trainer = make_train(cfg)
+    step = jax.jit(trainer.chunk)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    lrs = []
+    for _ in range(cfg.num_chunks):
+        state, m = step(state)
+        lrs.extend(np.asarray(m["train/learning_rate"]))
+    n = cfg.num_iterations
+    np.testing.assert_allclose(lrs, 1e-3 * (1 - np.arange(n) / n), rtol=1e-5)
