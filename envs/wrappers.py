@@ -38,16 +38,10 @@ class Wrapper:
         return self.env.unwrapped
 
 
-# --------------------------------------------------------------------------- time limit
+class _Delegates:
+    """Reads the step's outcome from the wrapped state ``inner``."""
 
-
-@struct.dataclass
-class TimeLimitState:
-    """A task state plus the number of steps taken since its reset."""
-
-    inner: State
-    steps: jax.Array  # int32[]
-    truncated: jax.Array  # bool[]: this step hit the limit
+    inner: Any
 
     @property
     def obs(self) -> jax.Array:
@@ -64,6 +58,18 @@ class TimeLimitState:
     @property
     def metrics(self) -> Mapping[str, jax.Array]:
         return self.inner.metrics
+
+
+# --------------------------------------------------------------------------- time limit
+
+
+@struct.dataclass
+class TimeLimitState(_Delegates):
+    """A task state plus the number of steps taken since its reset."""
+
+    inner: State
+    steps: jax.Array  # int32[]
+    truncated: jax.Array  # bool[]: this step hit the limit
 
 
 class TimeLimit(Wrapper):
@@ -199,7 +205,7 @@ class AutoReset(Wrapper):
 
 
 @struct.dataclass
-class EpisodeStatsState:
+class EpisodeStatsState(_Delegates):
     """Batched state with running and completed episode statistics.
 
     ``completed`` marks environments whose episode ended on this step;
@@ -215,28 +221,12 @@ class EpisodeStatsState:
     completed_length: jax.Array  # int32[B]
 
     @property
-    def obs(self) -> jax.Array:
-        return self.inner.obs
-
-    @property
     def final_obs(self) -> jax.Array:
         return self.inner.final_obs
 
     @property
-    def reward(self) -> jax.Array:
-        return self.inner.reward
-
-    @property
-    def terminated(self) -> jax.Array:
-        return self.inner.terminated
-
-    @property
     def truncated(self) -> jax.Array:
         return self.inner.truncated
-
-    @property
-    def metrics(self) -> Mapping[str, jax.Array]:
-        return self.inner.metrics
 
 
 class EpisodeStats(Wrapper):
