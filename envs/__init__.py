@@ -28,6 +28,29 @@ _REGISTRY: dict[str, str | Callable[..., Env]] = {
 }
 
 
+# name -> the Gymnasium environment the task reproduces.
+GYMNASIUM_IDS: dict[str, str] = {
+    "halfcheetah": "HalfCheetah-v5",
+    "hopper": "Hopper-v5",
+    "reacher": "Reacher-v5",
+    "humanoidstandup": "HumanoidStandup-v5",
+    "humanoid": "Humanoid-v5",
+}
+
+#: Task options that configure MJX only (Gymnasium's constructors do not take them).
+MJX_ONLY_OPTIONS = ("solver", "iterations", "ls_iterations")
+
+
+def gymnasium_id(name: str) -> str:
+    """The Gymnasium id of task ``name``; raises ``ValueError`` for tasks without one."""
+    if name not in GYMNASIUM_IDS:
+        raise ValueError(
+            f"task {name!r} has no Gymnasium counterpart (those that do: {', '.join(sorted(GYMNASIUM_IDS))}); "
+            "score it with --backend mjx"
+        )
+    return GYMNASIUM_IDS[name]
+
+
 def names() -> tuple[str, ...]:
     """Names of every registered task, sorted."""
     return tuple(sorted(_REGISTRY))

@@ -21,6 +21,17 @@ from ppo_jax.runner import run as train  # noqa: E402
 
 __version__ = "0.1.0"
 
+
+def evaluate(run, episodes: int = 10, backend: str = "gymnasium", seed: int = 0):
+    """Scores a run directory or :class:`TrainResult` in native Gymnasium or in MJX.
+
+    See :func:`ppo_jax.evaluate.evaluate`; returns an ``EvalReport``.
+    """
+    import importlib
+
+    return importlib.import_module("ppo_jax.evaluate").evaluate(run, episodes, backend, seed)
+
+
 __all__ = [
     "PRESETS",
     "CheckpointError",
@@ -30,6 +41,7 @@ __all__ = [
     "TrainState",
     "Trainer",
     "TrainingDiverged",
+    "evaluate",
     "gae",
     "load",
     "losses",

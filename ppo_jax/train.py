@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import os
 import sys
-import types
 from collections.abc import Sequence
 from pathlib import Path
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
+from ppo_jax._modules import make_callable
 
 
 def _flag_value(argv: Sequence[str], flag: str) -> str | None:
@@ -89,18 +89,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-class _TrainModule(types.ModuleType):
-    """``ppo_jax.train`` is both this module (``python -m ppo_jax.train``) and the
-    API function ``ppo_jax.train(config, progress_fn=None)``: importing the module
-    rebinds the package attribute to it, so the module itself must be callable."""
+def _train(config, progress_fn=None):
+    from ppo_jax.runner import run
 
-    def __call__(self, config, progress_fn=None):
-        from ppo_jax.runner import run
-
-        return run(config, progress_fn)
+    return run(config, progress_fn)
 
 
 if __name__ == "__main__":
     sys.exit(main())
 else:
-    sys.modules[__name__].__class__ = _TrainModule
+    make_callable(__name__, _train)

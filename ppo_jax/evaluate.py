@@ -1,0 +1,178 @@
+"""Scoring a trained policy: ``python -m ppo_jax.evaluate RUN_DIR [--episodes 10] [--backend gymnasium|mjx] [--seed S]``.
+
+``--backend gymnasium`` (the default) plays the run's deterministic policy,
+observation normaliser included, in native Gymnasium
+(``gymnasium.make("HalfCheetah-v5")`` etc., with the file's own solver), so
+returns compare with published tables. ``--backend mjx`` plays it in our MJX
+task, as the training run's evaluations do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import tyro
+
+import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
+from ppo_jax._modules import make_callable
+
+Backend = Literal["gymnasium", "mjx"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalReport:
+    """Undiscounted episode returns and lengths of ``episodes`` episodes."""
+
+    env_id: str
+    backend: str
+    returns: np.ndarray
+    lengths: np.ndarray
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns))
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths))
+
+    @property
+    def std_length(self) -> float:
+        return float(np.std(self.lengths))
+
+    def summary(self) -> str:
+        return (
+            f"{self.env_id} ({self.backend}), {len(self.returns)} episodes: return {self.mean_return:.2f} "
+            f"+- {self.std_return:.2f}, length {self.mean_length:.1f} +- {self.std_length:.1f}"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "env_id": self.env_id,
+            "backend": self.backend,
+            "mean_return": self.mean_return,
+            "std_return": self.std_return,
+            "mean_length": self.mean_length,
+            "std_length": self.std_length,
+            "returns": self.returns.tolist(),
+            "lengths": self.lengths.tolist(),
+        }
+
+
+def make_gymnasium_env(cfg: Any) -> Any:
+    """The native Gymnasium env of a run's task, with the run's task options and time limit."""
+    import gymnasium
+
+    import envs
+
+    kwargs = {k: v for k, v in cfg.env_kwargs.items() if k not in envs.MJX_ONLY_OPTIONS}
+    if cfg.episode_length is not None:
+        kwargs["max_episode_steps"] = cfg.episode_length
+    return gymnasium.make(envs.gymnasium_id(cfg.env), **kwargs)
+
+
+def play_gymnasium(
+    policy: Callable[[np.ndarray], np.ndarray], env: Any, episodes: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Runs ``episodes`` episodes (reset seeds ``seed, seed+1, ...``) until termination or truncation."""
+    returns, lengths = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(np.asarray(obs, np.float32)).astype(np.float64))
+            total += float(reward)
+            steps += 1
+            done = terminated or truncated
+        returns.append(total)
+        lengths.append(steps)
+    return np.array(returns), np.array(lengths)
+
+
+def evaluate(run: str | Path | Any, episodes: int = 10, backend: Backend = "gymnasium", seed: int = 0) -> EvalReport:
+    """Scores a run (a run directory or a :class:`~ppo_jax.runner.TrainResult`).
+
+    Raises ``ValueError`` for an unknown backend, a non-positive episode count,
+    or the Gymnasium backend on a task without a Gymnasium counterpart.
+    """
+    import jax
+
+    import envs
+    from ppo_jax.algos.ppo import make_train
+    from ppo_jax.evaluation import make_evaluator
+    from ppo_jax.runner import load
+
+    if backend not in ("gymnasium", "mjx"):
+        raise ValueError(f"backend={backend!r} is unknown; use 'gymnasium' or 'mjx'")
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1, e.g. 10")
+    result = load(run) if isinstance(run, (str, Path)) else run
+    cfg = result.config
+    if backend == "gymnasium":
+        env = make_gymnasium_env(cfg)
+        try:
+            returns, lengths = play_gymnasium(result.policy, env, episodes, seed)
+        finally:
+            env.close()
+        return EvalReport(envs.gymnasium_id(cfg.env), backend, returns, lengths)
+    trainer = make_train(cfg)
+    evaluator = make_evaluator(
+        trainer.env.unwrapped, trainer.networks, episodes, cfg.normalize_observations, cfg.episode_length
+    )
+    res = jax.device_get(
+        jax.jit(evaluator)(result.state.params["policy"], result.state.obs_stats, jax.random.PRNGKey(seed))
+    )
+    return EvalReport(cfg.env, backend, np.asarray(res.returns, np.float64), np.asarray(res.lengths))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalArgs:
+    """Score a trained run's deterministic policy."""
+
+    run_dir: Annotated[str, tyro.conf.arg(metavar="RUN_DIR")]
+    """Run directory made by ppo_jax.train."""
+    episodes: int = 10
+    """Number of episodes."""
+    backend: Backend = "gymnasium"
+    """``gymnasium``: native Gymnasium (MuJoCo C); ``mjx``: our MJX task."""
+    seed: int = 0
+    """Seed of the first episode's reset (episode i uses seed + i)."""
+    json: str | None = None
+    """Also write the report as JSON to this path."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from ppo_jax.checkpoint import CheckpointError
+
+    args = tyro.cli(
+        EvalArgs,
+        args=list(sys.argv[1:] if argv is None else argv),
+        config=(tyro.conf.FlagConversionOff, tyro.conf.PositionalRequiredArgs),
+    )
+    try:
+        if not (Path(args.run_dir) / "config.json").exists():
+            raise FileNotFoundError(f"{args.run_dir} is not a run directory (config.json is missing)")
+        report = evaluate(args.run_dir, args.episodes, args.backend, args.seed)
+    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    if args.json:
+        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+else:
+    make_callable(__name__, evaluate)
