@@ -40,21 +40,17 @@ class HalfCheetah(MjxEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def reset(self, key: jax.Array) -> State:
-        key, key_qpos, key_qvel = jax.random.split(key, 3)
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        key_qpos, key_qvel = jax.random.split(key)
         scale = self._reset_noise_scale
         nq, nv = self.mj_model.nq, self.mj_model.nv
         qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
         qvel = self.init_qvel + scale * jax.random.normal(key_qvel, (nv,), jnp.float32)
-        data = self._init_physics(qpos, qvel)
+        return qpos, qvel
+
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
         zero = jnp.zeros((), jnp.float32)
-        metrics = {
-            "x_position": data.qpos[0],
-            "x_velocity": zero,
-            "reward_forward": zero,
-            "reward_ctrl": zero,
-        }
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), metrics, key)
+        return {"x_position": data.qpos[0], "x_velocity": zero, "reward_forward": zero, "reward_ctrl": zero}
 
     def step(self, state: State, action: jax.Array) -> State:
         data0 = state.physics

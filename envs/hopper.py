@@ -51,15 +51,12 @@ class Hopper(MjxEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def reset(self, key: jax.Array) -> State:
-        key, key_qpos, key_qvel = jax.random.split(key, 3)
-        scale = self._reset_noise_scale
-        nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
-        data = self._init_physics(qpos, qvel)
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self._uniform_noise(key, self._reset_noise_scale)
+
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
         zero = jnp.zeros((), jnp.float32)
-        metrics = {
+        return {
             "x_position": data.qpos[0],
             "z_distance_from_origin": data.qpos[1] - self.init_qpos[1],
             "x_velocity": zero,
@@ -67,7 +64,6 @@ class Hopper(MjxEnv):
             "reward_ctrl": zero,
             "reward_survive": zero,
         }
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), metrics, key)
 
     def step(self, state: State, action: jax.Array) -> State:
         data0 = state.physics

@@ -57,13 +57,8 @@ class _HumanoidBase(MjxEnv):
         self._body_mass = mass
         self._total_mass = float(mass.sum())
 
-    def _reset_physics(self, key: jax.Array) -> mjx.Data:
-        scale = self._reset_noise_scale
-        key_qpos, key_qvel = jax.random.split(key)
-        nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
-        return self._init_physics(qpos, qvel)
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self._uniform_noise(key, self._reset_noise_scale)
 
     def _step_physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         data = super()._step_physics(data, action)
@@ -133,11 +128,9 @@ class Humanoid(_HumanoidBase):
         self._terminate_when_unhealthy = terminate_when_unhealthy
         self._healthy_z_range = healthy_z_range
 
-    def reset(self, key: jax.Array) -> State:
-        key, key_physics = jax.random.split(key)
-        data = self._reset_physics(key_physics)
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
         zero = jnp.zeros((), jnp.float32)
-        metrics = {
+        return {
             **self._position_info(data),
             "x_velocity": zero,
             "y_velocity": zero,
@@ -146,7 +139,6 @@ class Humanoid(_HumanoidBase):
             "reward_ctrl": zero,
             "reward_contact": zero,
         }
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), metrics, key)
 
     def step(self, state: State, action: jax.Array) -> State:
         data0 = state.physics
@@ -227,17 +219,9 @@ class HumanoidStandup(_HumanoidBase):
         self._impact_cost_weight = impact_cost_weight
         self._impact_cost_range = impact_cost_range
 
-    def reset(self, key: jax.Array) -> State:
-        key, key_physics = jax.random.split(key)
-        data = self._reset_physics(key_physics)
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
         zero = jnp.zeros((), jnp.float32)
-        metrics = {
-            **self._position_info(data),
-            "reward_linup": zero,
-            "reward_quadctrl": zero,
-            "reward_impact": zero,
-        }
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), metrics, key)
+        return {**self._position_info(data), "reward_linup": zero, "reward_quadctrl": zero, "reward_impact": zero}
 
     def step(self, state: State, action: jax.Array) -> State:
         data = self._step_physics(state.physics, action)

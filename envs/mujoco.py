@@ -7,10 +7,19 @@ implement.
 
 Like MuJoCo's ``mj_step``, ``mjx.step`` integrates *after* computing the
 derived quantities (``xpos``, ``cinert``, ``cvel``, ``qfrc_actuator``, ...),
-so after a step those are the values of the last substep's start state, just
-as in Gymnasium. ``cfrc_ext`` is not filled by ``mjx.step`` (nor by
-``mj_step``); Gymnasium calls ``mj_rnePostConstraint`` after every step, so
-tasks that observe it call :meth:`MjxEnv._rne_postconstraint`.
+so after a step those are not recomputed at the final state: with the Euler
+integrator (HalfCheetah) they are the last substep's start state's, with RK4
+(Hopper, Reacher, the humanoids) those of the last substep's fourth RK stage,
+close to the final state. Both engines do the same, so they match Gymnasium's
+(``tests/test_fidelity.py`` compares them). ``cfrc_ext`` is not filled by
+``mjx.step`` (nor by ``mj_step``); Gymnasium calls ``mj_rnePostConstraint``
+after every step, so tasks that observe it call
+:meth:`MjxEnv._rne_postconstraint`.
+
+A task subclass implements ``_reset_qpos_qvel`` (its reset noise),
+``_reset_metrics``, ``_get_obs`` and ``step``; :meth:`MjxEnv.reset` and
+:meth:`MjxEnv.reset_to` (the state at a given ``qpos``/``qvel``, e.g. a native
+MuJoCo state) are built from them.
 """
 
 from __future__ import annotations
@@ -30,9 +39,9 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from envs.base import Env
+from envs.base import Env, State
 
-_SOLVERS: dict[str, mujoco.mjtSolver] = {
+SOLVERS: dict[str, mujoco.mjtSolver] = {
     "newton": mujoco.mjtSolver.mjSOL_NEWTON,
     "cg": mujoco.mjtSolver.mjSOL_CG,
 }
@@ -65,15 +74,15 @@ class MjxEnv(Env):
         iterations: int,
         ls_iterations: int,
     ) -> None:
-        if solver not in _SOLVERS:
+        if solver not in SOLVERS:
             raise ValueError(
-                f"unknown solver {solver!r}: MJX supports {sorted(_SOLVERS)} (PGS is not implemented in MJX)"
+                f"unknown solver {solver!r}: MJX supports {sorted(SOLVERS)} (PGS is not implemented in MJX)"
             )
         path = asset_path(xml_file)
         if not os.path.exists(path):
             raise FileNotFoundError(f"MJCF file {path} does not exist")
         mj_model = mujoco.MjModel.from_xml_path(path)
-        mj_model.opt.solver = _SOLVERS[solver]
+        mj_model.opt.solver = SOLVERS[solver]
         mj_model.opt.iterations = int(iterations)
         mj_model.opt.ls_iterations = int(ls_iterations)
 
@@ -98,6 +107,56 @@ class MjxEnv(Env):
     @property
     def action_high(self) -> np.ndarray:
         return self.mj_model.actuator_ctrlrange[:, 1].astype(np.float32)
+
+    def reset(self, key: jax.Array) -> State:
+        key, key_physics = jax.random.split(key)
+        qpos, qvel = self._reset_qpos_qvel(key_physics)
+        return self.reset_to(qpos, qvel, key=key)
+
+    def reset_to(
+        self,
+        qpos: jax.Array,
+        qvel: jax.Array,
+        qacc_warmstart: jax.Array | None = None,
+        key: jax.Array | None = None,
+    ) -> State:
+        """The state a reset to ``(qpos, qvel)`` gives: physics with derived quantities,
+        the reset observation and metrics, zero reward, not terminated.
+
+        Args:
+          qpos: float[nq] positions (for the Reacher, the goal is its last two).
+          qvel: float[nv] velocities.
+          qacc_warmstart: float[nv] the constraint solver's warm start, i.e. the
+            previous step's ``qacc``; zeros (as after a reset) when ``None``. Give it to
+            continue from a mid-episode MuJoCo state exactly.
+          key: the state's PRNG key for later resets (``PRNGKey(0)`` when ``None``).
+        """
+        data = self._init_physics(qpos, qvel)
+        if qacc_warmstart is not None:
+            data = data.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, jnp.float32))
+        key = jax.random.PRNGKey(0) if key is None else key
+        zero = jnp.zeros((), jnp.float32)
+        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), self._reset_metrics(data), key)
+
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The task's random initial ``(qpos, qvel)`` (Gymnasium's reset noise)."""
+        raise NotImplementedError
+
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
+        """The metrics of the reset state (the same names ``step`` reports)."""
+        raise NotImplementedError
+
+    def _get_obs(self, data: mjx.Data) -> jax.Array:
+        """The observation at ``data``."""
+        raise NotImplementedError
+
+    def _uniform_noise(self, key: jax.Array, scale: float) -> tuple[jax.Array, jax.Array]:
+        """``init_qpos`` and ``init_qvel`` plus independent uniform noise on ``[-scale, scale]``."""
+        key_qpos, key_qvel = jax.random.split(key)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
+        qvel = self.init_qvel + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
+        return qpos, qvel
 
     def _body_id(self, name: str) -> int:
         """Index of the body called ``name``."""

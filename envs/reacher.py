@@ -40,8 +40,8 @@ class Reacher(MjxEnv):
         self._fingertip_id = self._body_id("fingertip")
         self._target_id = self._body_id("target")
 
-    def reset(self, key: jax.Array) -> State:
-        key, key_qpos, key_radius, key_angle, key_qvel = jax.random.split(key, 5)
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        key_qpos, key_radius, key_angle, key_qvel = jax.random.split(key, 4)
         nq, nv = self.mj_model.nq, self.mj_model.nv
         qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -0.1, 0.1)
         # Uniform on the disk |goal| < 0.2: radius 0.2 * sqrt(u), uniform angle.
@@ -50,11 +50,11 @@ class Reacher(MjxEnv):
         goal = radius * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
         qpos = qpos.at[-2:].set(goal)
         qvel = self.init_qvel + jax.random.uniform(key_qvel, (nv,), jnp.float32, -0.005, 0.005)
-        qvel = qvel.at[-2:].set(0.0)
-        data = self._init_physics(qpos, qvel)
+        return qpos, qvel.at[-2:].set(0.0)
+
+    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
         zero = jnp.zeros((), jnp.float32)
-        metrics = {"reward_dist": zero, "reward_ctrl": zero}
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), metrics, key)
+        return {"reward_dist": zero, "reward_ctrl": zero}
 
     def step(self, state: State, action: jax.Array) -> State:
         data = self._step_physics(state.physics, action)

@@ -16,25 +16,24 @@ ACTION_SIZES = {"halfcheetah": 6, "hopper": 3, "reacher": 2, "humanoid": 17, "hu
 
 
 @pytest.mark.parametrize("name", MJX_TASKS)
-def test_env_contract(name):
-    env = envs.make(name)
+def test_env_contract(name, compiled_task):
+    """Sizes, dtypes, metrics, finiteness and reset noise, with the session's compiled
+    batched reset and step (the same programs the fidelity tests use)."""
+    task = compiled_task(name)
+    env, n = task.env, task.batch_size
     assert env.observation_size == OBS_SIZES[name]  # Gymnasium v5 sizes
     assert env.action_size == ACTION_SIZES[name] == env.action_low.shape[0] == env.action_high.shape[0]
-    batch = envs.wrap_for_eval(env, 2)
 
-    def run(key):
-        s0 = batch.reset(key)
-        action = jax.random.uniform(key, (2, env.action_size), minval=env.action_low, maxval=env.action_high)
-        s1 = batch.step(s0, action)
-        s2 = batch.step(s1, action)
-        return s0, s1, s2
-
-    s0, s1, s2 = jax.jit(run)(jax.random.PRNGKey(0))
-    assert s0.obs.shape == (2, env.observation_size) and s0.obs.dtype == jnp.float32
+    key = jax.random.PRNGKey(0)
+    s0 = task.reset(jax.random.split(key, n))
+    action = jax.random.uniform(key, (n, env.action_size), minval=env.action_low, maxval=env.action_high)
+    s1 = task.step(s0, action)
+    s2 = task.step(s1, action)
+    assert s0.obs.shape == (n, env.observation_size) and s0.obs.dtype == jnp.float32
     assert set(s0.metrics) == set(s1.metrics) and s1.metrics, "reset and step report the same metrics"
     for s in (s0, s1, s2):
         assert np.all(np.isfinite(s.obs)) and np.all(np.isfinite(s.reward))
-        assert s.reward.shape == (2,) and s.terminated.dtype == jnp.bool_
+        assert s.reward.shape == (n,) and s.terminated.shape == (n,) and s.terminated.dtype == jnp.bool_
     assert not np.allclose(s0.obs, s2.obs), "stepping changes the observation"
     assert not np.allclose(s0.obs[0], s0.obs[1]), "reset noise differs between environments"
 

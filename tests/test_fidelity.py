@@ -1,0 +1,292 @@
+"""Fidelity: every MJX task against native Gymnasium ``v5`` (MuJoCo's C engine).
+
+The native data is made here, in well under a second of native MuJoCo per task: seeded
+random-action rollouts of ``gymnasium.make("<Task>-v5")``, reset whenever an episode ends.
+The MJX side uses the session's compiled batched programs (``compiled_task`` in conftest), the
+same ones the env contract test uses, so nothing here compiles again.
+
+Solver settings. The native model's solver, iterations and line-search iterations are set to
+the MJX task's (Newton, 4 / 8 by default), so the differences measured are MJX (float32, XLA)
+against MuJoCo C (float64) running the same algorithm. This matters most for the humanoids:
+their MJCF files ask for PGS (50 iterations), which MJX does not implement; against PGS the
+contact forces, hence ``cfrc_ext`` and the contact / impact cost, would differ by whatever PGS
+and Newton disagree on. The solver's warm start (``qacc_warmstart``, the previous step's
+accelerations) is part of what the next step starts from, so it is recorded with ``qpos`` and
+``qvel`` and given to MJX too.
+
+Tolerances. Every comparison is entry by entry, ``|mjx - native| <= tol * (1 + |native|)``
+(``tol`` is both the absolute and the relative tolerance), and a failure names the worst
+entry. Each ``tol`` is a little above the worst error measured on this 2-core CPU with the
+seeds below (the measured worst is in the comment next to it); ``1e-6`` is the floor, about
+8 float32 epsilons. Where they differ, the errors come from:
+
+- float32: MJX computes in float32 from the float64 native state rounded to float32; alone
+  that gives errors of 1e-7 to 1e-6 (the Reacher, the Hopper).
+- the solver: with at most 4 Newton iterations the contact forces have not converged, and
+  float32 against float64 changes both the iterates and where the tolerance test stops them:
+  up to ~1e-4 on velocities (the HalfCheetah, the humanoids) and ~1e-3 on the humanoids'
+  ``cfrc_ext``, which is these contact forces themselves.
+- discontinuities: where a contact switches on within a step (the floor's ``margin`` is
+  crossed in one of the RK4 stages), the step is discontinuous in the state. Native itself,
+  stepped from the same state perturbed by 1e-6, changes by up to 0.3 on ``qvel`` at such
+  samples. HumanoidStandup (lying on the floor with many contacts) has a few such samples,
+  where all its velocity-dependent entries differ by up to ~0.1: its one-step test allows
+  ``ONE_STEP_OUTLIERS`` of them, compared with ``ONE_STEP_OUTLIER_TOL``.
+- chaos: over 50 steps the HalfCheetah's flips and bounces amplify any difference (native
+  against itself from a state perturbed by 1e-6 differs by up to 1.03 (1 + |R|) in the 50-step
+  return R), so its per-episode 50-step return is only a sanity bound; its first 10 steps and
+  its mean return over the batch are compared tightly.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs.native import collect_transitions, make_native, physics_state
+
+TASKS = list(envs.GYMNASIUM_IDS)
+
+#: One-step samples per task, stepped in chunks of the task's batch size.
+ONE_STEP_SAMPLES = 256
+#: One sample every STRIDE native steps, so the samples spread over episode times: the
+#: 1000-step tasks' samples span a whole episode, the Reacher's 15 episodes of 50 steps; the
+#: Hopper and the Humanoid fall within a few dozen random-action steps, so theirs span many
+#: episodes (their terminating steps included).
+STRIDE = {"halfcheetah": 4, "hopper": 3, "reacher": 3, "humanoid": 3, "humanoidstandup": 4}
+SEED = 0
+OPEN_LOOP_STEPS = 50
+OPEN_LOOP_SEED = 1000  # native reset seeds OPEN_LOOP_SEED + i for the i-th of the batch
+
+#: The parts of the humanoids' 348-dim observation, in order (Gymnasium v5 defaults).
+HUMANOID_OBS_PARTS = {"qpos": 22, "qvel": 23, "cinert": 130, "cvel": 78, "qfrc_actuator": 17, "cfrc_ext": 78}
+
+#: One-step tolerances: the observation (the humanoids' by part), the reward, each reward
+#: term, and ``info``: the other scalar info entries (positions, velocities), all at once.
+#: Measured worst in the comments (256 samples each).
+ONE_STEP_TOL: dict[str, dict[str, float]] = {
+    "halfcheetah": {
+        "obs": 3e-4,  # 1.6e-4, qvel; the solver (1e-6 perturbations move native by 1.7e-3 there)
+        "reward": 3e-5,  # 1.7e-5
+        "reward_forward": 3e-5,  # 1.3e-5
+        "reward_ctrl": 1e-6,  # 0: a function of the action only
+        "info": 3e-5,  # 1.3e-5, x_velocity
+    },
+    "hopper": {
+        "obs": 1e-5,  # 4.6e-6
+        "reward": 2e-6,  # 9.3e-7
+        "reward_forward": 3e-6,  # 1.4e-6
+        "reward_ctrl": 1e-6,  # 2.3e-10
+        "reward_survive": 1e-6,  # 0
+        "info": 3e-6,  # 1.4e-6, x_velocity
+    },
+    "reacher": {
+        "obs": 2e-6,  # 8.4e-7
+        "reward": 1e-6,  # 9.3e-8
+        "reward_dist": 1e-6,  # 1.3e-7
+        "reward_ctrl": 1e-6,  # 5.7e-8
+        "info": 1e-6,  # no other scalar entries
+    },
+    "humanoid": {
+        "obs/qpos": 1e-5,  # 5.4e-6
+        "obs/qvel": 5e-4,  # 2.8e-4
+        "obs/cinert": 6e-5,  # 3.6e-5
+        "obs/cvel": 2e-4,  # 8.7e-5
+        "obs/qfrc_actuator": 1e-6,  # 5.7e-8: gear * ctrl
+        "obs/cfrc_ext": 3e-3,  # 1.7e-3: the unconverged contact forces
+        "reward": 5e-4,  # 3.2e-4, from reward_forward
+        "reward_forward": 2e-3,  # 1.4e-3: the center of mass's velocity, cvel's errors
+        "reward_ctrl": 1e-6,  # 2.1e-8
+        "reward_contact": 2e-4,  # 1.2e-4, from cfrc_ext
+        "reward_survive": 1e-6,  # 0
+        "info": 2e-3,  # 1.2e-3, x_velocity (y_velocity 8.7e-4)
+    },
+    "humanoidstandup": {  # all samples but ONE_STEP_OUTLIERS (4 seen: 81, 92, 107, 185)
+        "obs/qpos": 1e-5,  # 3.4e-6
+        "obs/qvel": 2e-4,  # 1.2e-4
+        "obs/cinert": 3e-5,  # 1.5e-5
+        "obs/cvel": 1.5e-4,  # 6.4e-5
+        "obs/qfrc_actuator": 1e-6,  # 5.7e-8: gear * ctrl
+        "obs/cfrc_ext": 4e-3,  # 2.4e-3: the unconverged contact forces
+        "reward": 2e-6,  # 7.6e-7
+        "reward_linup": 2e-6,  # 5.3e-7
+        "reward_quadctrl": 1e-6,  # 2e-8
+        "reward_impact": 4e-5,  # 2.3e-5, from cfrc_ext
+        "info": 2e-5,  # 9.0e-6, z_distance_from_origin at sample 107 (positions)
+    },
+}
+#: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
+#: module docstring), per compared quantity, and the tolerance that holds for them.
+ONE_STEP_OUTLIERS = {"humanoidstandup": 6}
+ONE_STEP_OUTLIER_TOL = {"humanoidstandup": 0.2}  # 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel)
+
+#: Open-loop tolerances, on batch-size episodes from native reset states: the reset
+#: observation, the return of the first 10 steps and of the first 50 (both up to a
+#: termination), and the mean 50-step return over the batch. Measured worst in the comments.
+OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
+    "halfcheetah": {
+        "reset_obs": 1e-6,  # 1.1e-8
+        "return_10": 3e-3,  # 1.0e-3
+        "return_50": 1.5,  # 0.55 (5.5 on -9.0): chaos; native against itself reaches 1.03
+        "mean_return_50": 0.03,  # 1.8e-3; the chaotic scatter's standard error is 0.009
+    },
+    "hopper": {
+        "reset_obs": 1e-6,  # 2.6e-8
+        "return_10": 3e-6,  # 7.8e-7
+        "return_50": 5e-6,  # 1.3e-6
+        "mean_return_50": 1e-6,  # 9e-9
+    },
+    "reacher": {
+        "reset_obs": 1e-6,  # 3.2e-8
+        "return_10": 1e-6,  # 1.3e-7
+        "return_50": 2e-5,  # 5.5e-6
+        "mean_return_50": 1e-6,  # 4e-8
+    },
+    "humanoid": {
+        "reset_obs": 2e-6,  # 8.1e-7, cinert and cvel
+        "return_10": 2e-5,  # 7.0e-6
+        "return_50": 1e-3,  # 5.7e-6; 3.4e-4 in one of 64 episodes tried (a contact switching)
+        "mean_return_50": 1e-5,  # 2e-7
+    },
+    "humanoidstandup": {
+        "reset_obs": 2e-6,  # 5.9e-7, cinert and cvel
+        "return_10": 1e-5,  # 2.2e-6
+        "return_50": 1e-2,  # 4.8e-3 (8.1 on 1676): contacts switching, as in the one-step outliers
+        "mean_return_50": 1e-3,  # 4.3e-4
+    },
+}
+
+
+def native_env(task) -> gymnasium.Env:
+    """``gymnasium.make`` of the task's v5 env, with the MJX task's solver settings."""
+    env = make_native(task.name, like=task.env)
+    assert env.unwrapped.model.opt.solver == task.env.mj_model.opt.solver
+    return env
+
+
+def obs_parts(name: str, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """``{"obs": obs}``, or the humanoids' observation split into its parts."""
+    if not name.startswith("humanoid"):
+        return {"obs": obs}
+    bounds = np.cumsum([0, *HUMANOID_OBS_PARTS.values()])
+    assert obs.shape[-1] == bounds[-1]
+    return {f"obs/{k}": obs[..., a:b] for k, a, b in zip(HUMANOID_OBS_PARTS, bounds[:-1], bounds[1:], strict=True)}
+
+
+def check_close(label, ours, ref, tol, failures, outliers=0, outlier_tol=None) -> None:
+    """Appends a line to ``failures`` unless ``|ours - ref| <= tol * (1 + |ref|)`` everywhere,
+    or everywhere but in at most ``outliers`` samples (rows), where ``outlier_tol`` holds."""
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, (label, ours.shape, ref.shape)
+    err = np.abs(ours - ref) / (1.0 + np.abs(ref))
+    err = np.where(np.isfinite(ours), err, np.inf)
+    idx = np.unravel_index(np.argmax(err), err.shape)
+    per_sample = err.reshape(len(err), -1).max(1) if err.ndim else err[None]
+    over = np.flatnonzero(per_sample > tol)
+    ok = len(over) <= outliers and (not len(over) or per_sample.max() <= outlier_tol)
+    line = (
+        f"{label}: worst |mjx - native| / (1 + |native|) = {err[idx]:.3g} at {tuple(map(int, idx))}"
+        f" (mjx {ours[idx]:.7g}, native {ref[idx]:.7g}); tol {tol:g}"
+    )
+    if outliers:
+        line += f"; {len(over)} samples over it {over.tolist()} (at most {outliers}, within {outlier_tol:g})"
+    print(line)
+    if not ok:
+        failures.append(line)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_one_step_matches_native(name, compiled_task):
+    """From native states spread over episodes, one MJX step (``frame_skip`` physics steps)
+    with the same action gives the native observation, reward, termination, reward terms and
+    other scalar info entries."""
+    task = compiled_task(name)
+    native_gym = native_env(task)
+    native = collect_transitions(native_gym, ONE_STEP_SAMPLES, STRIDE[name], SEED)
+    native_gym.close()
+    n = task.batch_size
+    assert ONE_STEP_SAMPLES % n == 0
+    chunks = []
+    for i in range(0, ONE_STEP_SAMPLES, n):
+        rows = slice(i, i + n)
+        state = task.init(native.qpos[rows], native.qvel[rows], native.qacc_warmstart[rows])
+        chunks.append(jax.device_get(task.step(state, native.action[rows])))
+    out = jax.tree.map(lambda *x: np.concatenate(x), *chunks)
+
+    tol = ONE_STEP_TOL[name]
+    terms = sorted(k for k in out.metrics if k.startswith("reward_"))
+    others = sorted(k for k in native.info if not k.startswith("reward_"))
+    assert terms == sorted(k for k in native.info if k.startswith("reward_")), "reward terms named as in info"
+    assert set(others) <= set(out.metrics), f"scalar info entries not reported: {set(others) - set(out.metrics)}"
+    ours = {**obs_parts(name, out.obs), "reward": out.reward, **{k: out.metrics[k] for k in terms}}
+    ref = {**obs_parts(name, native.obs), "reward": native.reward, **{k: native.info[k] for k in terms}}
+    assert set(tol) == set(ours) | {"info"}, "a tolerance for every compared quantity"
+    outliers = dict(outliers=ONE_STEP_OUTLIERS.get(name, 0), outlier_tol=ONE_STEP_OUTLIER_TOL.get(name))
+    failures: list[str] = []
+    for k in ours:
+        check_close(k, ours[k], ref[k], tol[k], failures, **outliers)
+    for k in others:
+        check_close(f"info {k}", out.metrics[k], native.info[k], tol["info"], failures, **outliers)
+    mismatched = np.flatnonzero(np.asarray(out.terminated) != native.terminated)
+    print(f"terminated: {int(native.terminated.sum())} native terminations, {mismatched.size} mismatches")
+    if mismatched.size:
+        failures.append(f"terminated differs at samples {mismatched.tolist()}")
+    assert not failures, "\n".join(failures)
+    assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_open_loop_return_matches_native(name, compiled_task):
+    """From batch-size native reset states and the same seeded random actions, 50 MJX steps
+    give the native reset observation, termination step and return (up to the termination)."""
+    task = compiled_task(name)
+    env, n = task.env, task.batch_size
+    rng = np.random.default_rng(OPEN_LOOP_SEED)
+    actions = rng.uniform(env.action_low, env.action_high, (OPEN_LOOP_STEPS, n, env.action_size)).astype(np.float32)
+
+    native = native_env(task)
+    starts, reset_obs = [], []
+    ref_rewards, ref_length = np.zeros((OPEN_LOOP_STEPS, n)), np.full(n, OPEN_LOOP_STEPS)
+    for i in range(n):
+        obs, _ = native.reset(seed=OPEN_LOOP_SEED + i)
+        starts.append(physics_state(native))
+        reset_obs.append(obs)
+        for t in range(OPEN_LOOP_STEPS):
+            _, ref_rewards[t, i], terminated, _, _ = native.step(actions[t, i])
+            if terminated:
+                ref_length[i] = t + 1
+                break
+    native.close()
+
+    state = task.init(*(np.stack(x) for x in zip(*starts, strict=True)))
+    obs0 = np.asarray(state.obs)
+    rewards, terminated = [], []
+    for t in range(OPEN_LOOP_STEPS):
+        state = task.step(state, actions[t])
+        rewards.append(np.asarray(state.reward))
+        terminated.append(np.asarray(state.terminated))
+    terminated = np.stack(terminated)
+    length = np.where(terminated.any(0), terminated.argmax(0) + 1, OPEN_LOOP_STEPS)
+    rewards = np.where(np.arange(OPEN_LOOP_STEPS)[:, None] < length, np.stack(rewards), 0.0)
+
+    tol = OPEN_LOOP_TOL[name]
+    failures: list[str] = []
+    check_close("reset obs", obs0, np.stack(reset_obs), tol["reset_obs"], failures)
+    mismatched = np.flatnonzero(length != ref_length)
+    print(f"episode lengths: native {np.unique(ref_length).tolist()}, {mismatched.size} mismatches")
+    if mismatched.size:
+        failures.append(
+            f"termination step differs at {mismatched.tolist()}: {length[mismatched]} != {ref_length[mismatched]}"
+        )
+    returns, ref_returns = rewards.sum(0), ref_rewards.sum(0)
+    print(
+        f"50-step returns: native mean {ref_returns.mean():.5g}, |mjx - native| max {np.abs(returns - ref_returns).max():.3g}"
+    )
+    check_close("return_10", rewards[:10].sum(0), ref_rewards[:10].sum(0), tol["return_10"], failures)
+    check_close("return_50", returns, ref_returns, tol["return_50"], failures)
+    check_close("mean_return_50", returns.mean(), ref_returns.mean(), tol["mean_return_50"], failures)
+    assert not failures, "\n".join(failures)
+    assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"
