@@ -12,8 +12,15 @@ import ppo_jax
 from ppo_jax import TrainConfig
 
 # The shapes of test_mjx's smoke run, so the compiled chunk is shared through the compilation cache.
-TINY = dict(num_envs=8, unroll_length=8, num_minibatches=2, update_epochs=2, iterations_per_chunk=2,
-            total_timesteps=1, progress=False)
+TINY = dict(
+    num_envs=8,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    iterations_per_chunk=2,
+    total_timesteps=1,
+    progress=False,
+)
 
 
 @pytest.fixture(scope="module")
@@ -40,13 +47,27 @@ def test_gymnasium_backend_refuses_a_task_without_counterpart(pointmass_run):
 
 
 def test_gymnasium_backend_scores_a_halfcheetah_run(tmp_path, subprocess_env):
-    cfg = TrainConfig(env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path),
-                      run_name="hc", **TINY)
+    cfg = TrainConfig(
+        env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY
+    )
     ppo_jax.train(cfg)
     out = subprocess.run(
-        [sys.executable, "-m", "ppo_jax.evaluate", str(tmp_path / "hc"), "--episodes", "3", "--seed", "4",
-         "--json", str(tmp_path / "score.json")],
-        capture_output=True, text=True, env=subprocess_env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "ppo_jax.evaluate",
+            str(tmp_path / "hc"),
+            "--episodes",
+            "3",
+            "--seed",
+            "4",
+            "--json",
+            str(tmp_path / "score.json"),
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+        timeout=300,
     )
     assert out.returncode == 0, out.stderr
     assert "HalfCheetah-v5 (gymnasium), 3 episodes" in out.stdout
@@ -60,6 +81,11 @@ def test_gymnasium_backend_scores_a_halfcheetah_run(tmp_path, subprocess_env):
 
 
 def test_cli_bad_run_directory(tmp_path, subprocess_env):
-    out = subprocess.run([sys.executable, "-m", "ppo_jax.evaluate", str(tmp_path / "nothing")],
-                         capture_output=True, text=True, env=subprocess_env, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "ppo_jax.evaluate", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+        timeout=120,
+    )
     assert out.returncode == 2 and "is not a run directory" in out.stderr and "Traceback" not in out.stderr
