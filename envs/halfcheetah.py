@@ -4,7 +4,9 @@ Same model file (``half_cheetah.xml``), frame skip 5, observation
 ``qpos[1:] ++ qvel`` (17 dims), reward ``forward_reward_weight * x_velocity -
 ctrl_cost_weight * |action|^2``, no termination, reset noise uniform on qpos
 and Gaussian on qvel. Known difference: the constraint solver is set
-explicitly (Newton by default, with few iterations) and computed in float32.
+explicitly, Newton with 4 / 8 (line-search) iterations by default against the file's
+100 / 50 (the same steps to 1.4e-4, 4x faster; README, Solver settings), and
+computed in float32.
 """
 
 from __future__ import annotations

@@ -5,7 +5,9 @@ Same model file (``hopper.xml``, RK4), frame skip 4, observation
 ctrl`` with the healthy reward paid only while healthy, termination when
 unhealthy (state, z and angle ranges, strict inequalities), reset noise
 uniform on qpos and qvel. Known difference: the constraint solver is set
-explicitly (Newton by default, with few iterations) and computed in float32.
+explicitly, Newton with 4 / 8 (line-search) iterations by default against the file's
+100 / 50 (the same steps to 5e-6, 3x faster; README, Solver settings), and
+computed in float32.
 """
 
 from __future__ import annotations

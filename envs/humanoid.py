@@ -8,9 +8,11 @@ Gymnasium, ``cfrc_ext`` is computed (``rne_postconstraint``) after every step
 but not at reset, so the reset observation has zeros there.
 
 Known differences: the files ask for PGS with 50 iterations, which MJX does
-not implement, so the solver is set explicitly (Newton by default, with few
-iterations); contact forces, hence ``cfrc_ext`` and the contact/impact cost,
-depend on the solver and differ most from MuJoCo's. Everything is float32.
+not implement, so the solver is set explicitly: Newton with 4 / 8 (line-search)
+iterations for Humanoid, 10 / 20 for HumanoidStandup, whose many floor contacts
+need more (README, Solver settings). Contact forces, hence ``cfrc_ext`` and the
+contact/impact cost, depend on the solver and differ most from Gymnasium's.
+Everything is float32.
 Gymnasium's HumanoidStandup code ignores ``uph_cost_weight``; here it scales
 ``reward_linup`` (identical at the default 1). The
 vector info entries ``tendon_length``/``tendon_velocity`` are not reported.
@@ -198,8 +200,8 @@ class HumanoidStandup(_HumanoidBase):
         include_cfrc_ext_in_observation: bool = True,
         *,
         solver: str = "newton",
-        iterations: int = 4,
-        ls_iterations: int = 8,
+        iterations: int = 10,
+        ls_iterations: int = 20,
     ) -> None:
         super().__init__(
             xml_file,

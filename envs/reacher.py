@@ -5,8 +5,9 @@ Same model file (``reacher.xml``, RK4), frame skip 2, observation
 reward ``-reward_dist_weight * |fingertip - target| - reward_control_weight *
 |action|^2``, no termination. The goal is uniform on the disk of radius 0.2,
 the same distribution as Gymnasium's rejection sampling, drawn in closed form.
-Known difference: the constraint solver is set explicitly (Newton by default,
-with few iterations) and computed in float32.
+Known difference: the constraint solver is set explicitly, Newton with 2 / 4
+(line-search) iterations by default against the file's 100 / 50 (the same steps
+to 1e-6, 2x faster; README, Solver settings), and computed in float32.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ class Reacher(MjxEnv):
         reward_control_weight: float = 1.0,
         *,
         solver: str = "newton",
-        iterations: int = 4,
-        ls_iterations: int = 8,
+        iterations: int = 2,
+        ls_iterations: int = 4,
     ) -> None:
         super().__init__(xml_file, frame_skip, solver=solver, iterations=iterations, ls_iterations=ls_iterations)
         self._reward_dist_weight = reward_dist_weight

@@ -6,7 +6,8 @@ The MJX side uses the session's compiled batched programs (``compiled_task`` in 
 same ones the env contract test uses, so nothing here compiles again.
 
 Solver settings. The native model's solver, iterations and line-search iterations are set to
-the MJX task's (Newton, 4 / 8 by default), so the differences measured are MJX (float32, XLA)
+the MJX task's (Newton; 4 / 8 iterations / line-search iterations by default, 2 / 4 for the
+Reacher, 10 / 20 for HumanoidStandup), so the differences measured are MJX (float32, XLA)
 against MuJoCo C (float64) running the same algorithm. This matters most for the humanoids:
 their MJCF files ask for PGS (50 iterations), which MJX does not implement; against PGS the
 contact forces, hence ``cfrc_ext`` and the contact / impact cost, would differ by whatever PGS
@@ -104,7 +105,10 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
         "reward_survive": 1e-6,  # 0
         "info": 2e-3,  # 1.2e-3, x_velocity (y_velocity 8.7e-4)
     },
-    "humanoidstandup": {  # all samples but ONE_STEP_OUTLIERS (4 seen: 81, 92, 107, 185)
+    # All samples but ONE_STEP_OUTLIERS. The worst values in the comments were measured with
+    # Newton 4 / 8; with the default 10 / 20 the same tolerances hold for all but 5 samples
+    # (34, 36, 50, 85, 221: contacts switching, see ONE_STEP_OUTLIER_TOL).
+    "humanoidstandup": {
         "obs/qpos": 1e-5,  # 3.4e-6
         "obs/qvel": 2e-4,  # 1.2e-4
         "obs/cinert": 3e-5,  # 1.5e-5
@@ -121,7 +125,9 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
 #: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
 #: module docstring), per compared quantity, and the tolerance that holds for them.
 ONE_STEP_OUTLIERS = {"humanoidstandup": 6}
-ONE_STEP_OUTLIER_TOL = {"humanoidstandup": 0.2}  # 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel)
+#: At Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203 (cfrc_ext), 0.0186 (qvel);
+#: at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
+ONE_STEP_OUTLIER_TOL = {"humanoidstandup": 0.05}
 
 #: Open-loop tolerances, on batch-size episodes from native reset states: the reset
 #: observation, the return of the first 10 steps and of the first 50 (both up to a
@@ -154,8 +160,8 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
     "humanoidstandup": {
         "reset_obs": 2e-6,  # 5.9e-7, cinert and cvel
         "return_10": 1e-5,  # 2.2e-6
-        "return_50": 1e-2,  # 4.8e-3 (8.1 on 1676): contacts switching, as in the one-step outliers
-        "mean_return_50": 1e-3,  # 4.3e-4
+        "return_50": 1e-2,  # 5.7e-3 (9.2 on 1606): contacts switching, as in the one-step outliers
+        "mean_return_50": 2e-4,  # 5.3e-5 (4.3e-4 at Newton 4 / 8)
     },
 }
 
