@@ -97,6 +97,22 @@ class MjxEnv(Env):
         self.init_qvel: np.ndarray = np.zeros(mj_model.nv, np.float32)
 
     @property
+    def max_vmap(self) -> int:
+        """Most environments to step in one ``jax.vmap`` (``envs.Batch`` groups larger
+        batches with ``lax.map``; XLA:CPU gains nothing from wider vmaps anyway).
+
+        From about ``4e5 / nv**3`` environments per call, jaxlib's batched LAPACK
+        Cholesky (MJX's Newton solver factors an ``nv x nv`` matrix per environment)
+        splits the batch over XLA's CPU thread pool and waits for it; when every pool
+        thread is running a device's program and waits the same way (one PJRT thread
+        per device, ``PJRT_NPROC=1``), the process hangs. Measured on two host devices:
+        HalfCheetah (nv 9) ran with 512 per call and hung with 1024; Humanoid (nv 23)
+        ran with 32 and hung with 256.
+        """
+        nv = int(self.mj_model.nv)
+        return max(1, min(1024, 400_000 // nv**3))
+
+    @property
     def action_size(self) -> int:
         return int(self.mj_model.nu)
 

@@ -12,7 +12,7 @@ carry a leading ``[num_envs]`` axis.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -98,27 +98,47 @@ class TimeLimit(Wrapper):
 # --------------------------------------------------------------------------- batching
 
 
+def _group_size(num_envs: int, max_vmap: int) -> int:
+    """The largest divisor of ``num_envs`` that is at most ``max_vmap``."""
+    return max(d for d in range(1, min(num_envs, max_vmap) + 1) if num_envs % d == 0)
+
+
 class Batch(Wrapper):
     """Runs ``num_envs`` copies of an unbatched env under ``jax.vmap``.
 
-    ``reset`` takes one key and splits it into one key per environment.
+    ``reset`` takes one key and splits it into one key per environment. More
+    than ``max_vmap`` environments (default: the task's ``max_vmap`` attribute,
+    if it has one, e.g. :attr:`envs.mujoco.MjxEnv.max_vmap`) are stepped as a
+    ``lax.map`` over equal groups of at most that many; the results are the same.
     """
 
-    def __init__(self, env: Any, num_envs: int):
+    def __init__(self, env: Any, num_envs: int, max_vmap: int | None = None):
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
         super().__init__(env)
         self.num_envs = int(num_envs)
+        if max_vmap is None:
+            max_vmap = getattr(env.unwrapped, "max_vmap", None)
+        self.group_size = self.num_envs if max_vmap is None else _group_size(self.num_envs, max_vmap)
+
+    def _map(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``jax.vmap(fn)(*args)`` over the leading axis, in groups of ``group_size``."""
+        if self.group_size == self.num_envs:
+            return jax.vmap(fn)(*args)
+        groups = self.num_envs // self.group_size
+        split = lambda x: x.reshape((groups, self.group_size) + x.shape[1:])  # noqa: E731
+        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(split, args))
+        return jax.tree.map(lambda x: x.reshape((self.num_envs,) + x.shape[2:]), out)
 
     def reset(self, key: jax.Array) -> Any:
-        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+        return self._map(self.env.reset, jax.random.split(key, self.num_envs))
 
     def reset_each(self, keys: jax.Array) -> Any:
         """Resets with one key per environment (``keys: uint32[num_envs, 2]``)."""
-        return jax.vmap(self.env.reset)(keys)
+        return self._map(self.env.reset, keys)
 
     def step(self, state: Any, action: jax.Array) -> Any:
-        return jax.vmap(self.env.step)(state, action)
+        return self._map(self.env.step, state, action)
 
 
 # --------------------------------------------------------------------------- auto-reset
@@ -135,7 +155,7 @@ class AutoResetState:
     """
 
     inner: Any
-    key: jax.Array  # uint32[2]: draws the reset keys
+    key: jax.Array  # uint32[B, 2]: each environment's reset keys are drawn from its own
     reward: jax.Array  # [B]
     terminated: jax.Array  # bool[B]
     truncated: jax.Array  # bool[B]
@@ -165,6 +185,9 @@ class AutoReset(Wrapper):
     """Resets finished episodes of a batched env, keeping the real final obs.
 
     Each reset draws a fresh key, so episodes start from new random states.
+    Every environment draws its keys from its own stream, so every leaf of the
+    state is batched (the env axis first) and a slice of the batch is a valid
+    state of a smaller batch: the trainer shards the batch over devices that way.
     The reset runs only on steps where some episode ended (``lax.cond`` on the
     whole batch), so long synchronised episodes pay for it rarely.
     """
@@ -175,6 +198,7 @@ class AutoReset(Wrapper):
     def reset(self, key: jax.Array) -> AutoResetState:
         key, reset_key = jax.random.split(key)
         inner = self.env.reset(reset_key)
+        key = jax.random.split(key, self.num_envs)
         zeros = jnp.zeros(self.num_envs, jnp.float32)
         flags = jnp.zeros(self.num_envs, bool)
         metrics = {k: jnp.zeros_like(v) for k, v in inner.metrics.items()}
@@ -183,10 +207,11 @@ class AutoReset(Wrapper):
     def step(self, state: AutoResetState, action: jax.Array) -> AutoResetState:
         stepped = self.env.step(state.inner, action)
         done = stepped.terminated | stepped.truncated
-        key, reset_key = jax.random.split(state.key)
+        keys = jax.vmap(jax.random.split)(state.key)  # [B, 2, 2]
+        key, reset_keys = keys[:, 0], keys[:, 1]
 
         def reset_done(s: Any) -> Any:
-            fresh = self.env.reset_each(jax.random.split(reset_key, self.num_envs))
+            fresh = self.env.reset_each(reset_keys)
             return _select(done, fresh, s)
 
         inner = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, stepped)

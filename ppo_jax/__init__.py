@@ -12,6 +12,27 @@ import os as _os
 # batches with more than one PJRT thread; one is also faster here.
 _os.environ.setdefault("PJRT_NPROC", "1")
 
+
+def _host_devices() -> int:
+    """``PPO_JAX_HOST_DEVICES``, else the cores this process may use."""
+    value = _os.environ.get("PPO_JAX_HOST_DEVICES")
+    if value:
+        return max(1, int(value))
+    try:
+        return len(_os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return _os.cpu_count() or 1
+
+
+# XLA:CPU runs one batched MJX step on one core. One host device per core lets
+# the trainer split the env batch over the cores (TrainConfig.num_devices).
+# This takes effect only if JAX's backends have not started yet; a device count
+# already in XLA_FLAGS is kept.
+if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (
+        _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_host_devices()}"
+    ).strip()
+
 from ppo_jax import gae, losses  # noqa: E402
 from ppo_jax.algos.ppo import Hyperparams, Trainer, TrainState, make_train  # noqa: E402
 from ppo_jax.checkpoint import CheckpointError  # noqa: E402

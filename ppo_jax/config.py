@@ -68,6 +68,10 @@ class TrainConfig:
     """Passes over each rollout batch."""
     iterations_per_chunk: int = 10
     """Training iterations run by one call of the compiled chunk (host syncs in between)."""
+    num_devices: int | None = None
+    """Devices to split the env batch over (each steps num_envs/num_devices envs; gradients
+    are averaged); ``None``: as many local devices as divide the sizes. On a CPU, ppo_jax
+    exposes one host device per core (see ``ppo_jax/__init__.py``)."""
 
     # ---- optimisation (traced: one compiled program serves every value)
     learning_rate: float = 3e-4
@@ -238,6 +242,15 @@ def _validate(c: TrainConfig) -> None:
     ):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
+    need(
+        c.num_devices is None or (isinstance(c.num_devices, int) and c.num_devices >= 1),
+        f"num_devices={c.num_devices!r} must be a positive integer or None (every local device)",
+    )
+    if c.num_devices is not None and (c.num_envs % c.num_devices or c.minibatch_size % c.num_devices):
+        raise ValueError(
+            f"num_devices={c.num_devices} must divide num_envs={c.num_envs} and the minibatch size "
+            f"{c.minibatch_size} (num_envs*unroll_length/num_minibatches); change num_envs or num_devices"
+        )
     for name in ("eval_every", "checkpoint_every"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")

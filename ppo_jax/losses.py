@@ -9,9 +9,16 @@ import jax
 import jax.numpy as jnp
 
 
-def normalize_advantages(advantages: jax.Array, eps: float = 1e-8) -> jax.Array:
-    """Zero mean, unit standard deviation over all entries."""
-    return (advantages - advantages.mean()) / (advantages.std() + eps)
+def normalize_advantages(advantages: jax.Array, eps: float = 1e-8, axis_name: str | None = None) -> jax.Array:
+    """Zero mean, unit standard deviation over all entries (with ``axis_name``,
+    inside ``shard_map``: over the entries of every device, all of the same size)."""
+    mean = advantages.mean()
+    if axis_name is not None:
+        mean = jax.lax.pmean(mean, axis_name)
+    var = jnp.square(advantages - mean).mean()
+    if axis_name is not None:
+        var = jax.lax.pmean(var, axis_name)
+    return (advantages - mean) / (jnp.sqrt(var) + eps)
 
 
 def clipped_surrogate(

@@ -32,12 +32,22 @@ class RunningStats:
         return jnp.sqrt(self.var)
 
 
-def update(stats: RunningStats, batch: jax.Array) -> RunningStats:
-    """Merges a batch ``[..., D]`` into ``stats`` (exact, order independent up to rounding)."""
+def update(stats: RunningStats, batch: jax.Array, axis_name: str | None = None) -> RunningStats:
+    """Merges a batch ``[..., D]`` into ``stats`` (exact, order independent up to rounding).
+
+    With ``axis_name`` (inside ``shard_map``), the batch is the union of every
+    device's ``batch`` along that mesh axis, all of the same size, and every
+    device gets the same result.
+    """
     x = batch.reshape(-1, batch.shape[-1]).astype(jnp.float32)
     n = jnp.asarray(x.shape[0], jnp.float32)
     batch_mean = x.mean(0)
+    if axis_name is not None:
+        batch_mean = jax.lax.pmean(batch_mean, axis_name)
+        n = jax.lax.psum(n, axis_name)
     batch_m2 = jnp.sum(jnp.square(x - batch_mean), 0)
+    if axis_name is not None:
+        batch_m2 = jax.lax.psum(batch_m2, axis_name)
     total = stats.count + n
     delta = batch_mean - stats.mean
     mean = stats.mean + delta * (n / total)

@@ -196,11 +196,12 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
         )
     else:
         state = jax.jit(trainer.init)(init_key)
+    state = trainer.place(state)  # the env batch split over trainer.devices
     if run_dir is not None:
         (run_dir / "config.json").write_text(cfg.to_json())
 
     t0 = time.perf_counter()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    chunk = trainer.compile_chunk(state)
     compile_s = time.perf_counter() - t0
     evaluator = make_evaluator(
         trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length
@@ -210,7 +211,8 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     eval_compile_s = time.perf_counter() - t0
     log(
         f"{cfg.env}: compiled the training chunk in {compile_s:.1f}s and the evaluator in {eval_compile_s:.1f}s "
-        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk)"
+        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk"
+        f"{f', on {len(trainer.devices)} devices' if len(trainer.devices) > 1 else ''})"
     )
 
     start_iteration = int(state.iteration)

@@ -46,7 +46,7 @@ def test_chunk_compiles_once(trainer):
         return trainer.chunk(state)
 
     step = jax.jit(chunk, donate_argnums=0)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))  # laid out as the chunk returns it
     state, m1 = step(state)
     state, m2 = step(state)
     jax.block_until_ready(m2)
@@ -153,11 +153,12 @@ def test_policy_maps_observations_into_the_action_box():
 
 @pytest.mark.parametrize(
     "variant",
-    [{}, {"squash": True, "state_dependent_std": True, "clip_value": True, "anneal_lr": True}],
-    ids=["default", "squash-statestd-clipvalue-anneal"],
+    [{"num_devices": 1}, {"squash": True, "state_dependent_std": True, "clip_value": True, "anneal_lr": True}],
+    ids=["one-device", "squash-statestd-clipvalue-anneal"],
 )
 def test_learns_pointmass(variant):
-    """A random policy scores ~22 per episode; the preset must reach 75 within its budget."""
+    """A random policy scores ~22 per episode; the preset must reach 75 within its budget
+    (on one device, and on every device there is; ``test_sharding`` runs it on two)."""
     cfg = ppo_jax.preset("pointmass", output_dir=None, progress=False, **variant)
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]

@@ -113,3 +113,16 @@ def test_registry_errors_list_what_exists():
     with pytest.raises(ValueError, match="has no option bogus; its options are: dt"):
         envs.make("pointmass", bogus=1)
     assert {"halfcheetah", "hopper", "reacher", "humanoid", "humanoidstandup", "pointmass"} <= set(envs.names())
+
+
+def test_batch_in_groups_equals_one_vmap():
+    """More than ``max_vmap`` envs run as a ``lax.map`` over groups; nothing else changes."""
+    task = envs.make("pointmass")
+    whole, grouped = envs.wrappers.Batch(task, 12), envs.wrappers.Batch(task, 12, max_vmap=5)
+    assert (whole.group_size, grouped.group_size) == (12, 4)
+    key = jax.random.PRNGKey(3)
+    s_whole, s_grouped = jax.jit(whole.reset)(key), jax.jit(grouped.reset)(key)
+    action = jax.random.uniform(key, (12, task.action_size), minval=-1.0, maxval=1.0)
+    s_whole, s_grouped = jax.jit(whole.step)(s_whole, action), jax.jit(grouped.step)(s_grouped, action)
+    for a, b in zip(jax.tree.leaves(s_whole), jax.tree.leaves(s_grouped), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

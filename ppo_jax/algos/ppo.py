@@ -4,6 +4,14 @@ One iteration is rollout -> values -> GAE -> ``update_epochs`` epochs of
 ``num_minibatches`` Adam steps -> observation statistics. :func:`make_train`
 returns pure functions; ``Trainer.chunk`` scans ``iterations_per_chunk`` of
 them and is the one function the host ``jax.jit``-s.
+
+Several devices (``num_devices``, e.g. the host devices ppo_jax exposes on a
+multi-core CPU): the chunk is a ``shard_map`` over a one-axis mesh. Each device
+steps its slice of the env batch and updates on its slice of every minibatch;
+gradients, advantage and observation statistics, the KL early stop and the
+metrics are averaged across devices (``pmean``), so the parameters stay
+identical everywhere and an update is that of the whole minibatch. The train
+state keeps its global shapes, so checkpoints do not depend on the device count.
 """
 
 from __future__ import annotations
@@ -14,8 +22,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs
 from ppo_jax import losses
@@ -103,22 +113,95 @@ class Trainer:
     """The pure functions of one configured run (no state of their own)."""
 
     config: TrainConfig
-    env: Any  # batched training env
+    env: Any  # batched training env (all num_envs environments)
     networks: Networks
     init: Callable[[jax.Array], TrainState]
-    iteration: Callable[[TrainState], tuple[TrainState, Metrics]]
+    iteration: Callable[[TrainState], tuple[TrainState, Metrics]]  # one device's view (see make_train)
     chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
     metric_names: tuple[str, ...]
+    devices: tuple[Any, ...]  # the chunk runs on these; the env batch is split over them
+
+    def shardings(self, state: TrainState) -> Any:
+        """The placement of every leaf of ``state`` the chunk works on: the env
+        states split along the env axis over :attr:`devices`, the rest replicated."""
+        mesh = Mesh(np.array(self.devices), (AXIS,))
+        specs = state_specs(state)
+        return jax.tree.map(lambda spec: NamedSharding(mesh, spec), specs)
+
+    def compile_chunk(self, state: TrainState) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
+        """``chunk`` compiled ahead of time for states laid out like ``state`` (donated).
+
+        The output state keeps :meth:`shardings`: XLA would otherwise give the
+        zero-size leaves of MJX data (e.g. ``mocap_pos`` ``[B, 0, 3]``) back
+        replicated, and the next call would be refused.
+        """
+        if len(self.devices) == 1:
+            return jax.jit(self.chunk, donate_argnums=0).lower(state).compile()
+        shardings = self.shardings(state)
+        replicated = NamedSharding(Mesh(np.array(self.devices), (AXIS,)), PartitionSpec())
+        fn = jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
+        return fn.lower(state).compile()
+
+    def place(self, state: TrainState) -> TrainState:
+        """``state`` on :attr:`devices`, laid out as :meth:`shardings` says (call it on a
+        fresh or restored state before the first ``chunk``)."""
+        if len(self.devices) == 1:
+            return jax.device_put(state, self.devices[0])
+        return jax.jit(lambda s: s, out_shardings=self.shardings(state))(state)
+
+
+#: Name of the mesh axis the env batch is split along.
+AXIS = "envs"
+
+
+def state_specs(state: TrainState) -> TrainState:
+    """``PartitionSpec`` of every leaf: the env axis of ``env_state`` on :data:`AXIS`."""
+    split, whole = PartitionSpec(AXIS), PartitionSpec()
+    specs = jax.tree.map(lambda _: whole, state)
+    return specs.replace(env_state=jax.tree.map(lambda _: split, state.env_state))
+
+
+def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
+    """The devices of ``cfg.num_devices`` (``None``: every local device), checked
+    against the sizes: each must get a whole share of the envs and of each minibatch."""
+    available = jax.local_devices()
+    n = len(available) if cfg.num_devices is None else cfg.num_devices
+    if n > len(available):
+        raise ValueError(
+            f"num_devices={n} but only {len(available)} {available[0].platform} devices are visible; "
+            f"use num_devices={len(available)} or fewer"
+        )
+    if cfg.num_devices is None:  # the largest count that divides the sizes
+        while n > 1 and (cfg.num_envs % n or cfg.minibatch_size % n):
+            n -= 1
+    if cfg.num_envs % n or cfg.minibatch_size % n:
+        raise ValueError(
+            f"num_devices={n} must divide num_envs={cfg.num_envs} and the minibatch size "
+            f"{cfg.minibatch_size} (num_envs*unroll_length/num_minibatches); change num_envs or num_devices"
+        )
+    return tuple(available[:n])
 
 
 def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
-    """Builds the pure training functions for ``cfg`` on ``task`` (default: ``envs.make(cfg.env)``)."""
+    """Builds the pure training functions for ``cfg`` on ``task`` (default: ``envs.make(cfg.env)``).
+
+    ``Trainer.chunk`` runs on ``Trainer.devices``. ``Trainer.iteration`` is one
+    device's iteration: with one device, the whole iteration on all ``num_envs``
+    environments; with several, it runs only inside the chunk's ``shard_map``.
+    """
     task = envs.make(cfg.env, **cfg.env_kwargs) if task is None else task
+    devices = resolve_devices(cfg)
+    n_dev = len(devices)
+    axis = AXIS if n_dev > 1 else None
     env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length)
+    local_env = envs.wrap_for_training(task, cfg.num_envs // n_dev, cfg.episode_length) if axis else env
     networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
-    rollout = make_rollout(env, networks, cfg.unroll_length, cfg.normalize_observations)
+    rollout = make_rollout(local_env, networks, cfg.unroll_length, cfg.normalize_observations)
     see = lambda stats, obs: observe(cfg.normalize_observations, stats, obs)  # noqa: E731
-    n_mb, mb_size = cfg.num_minibatches, cfg.minibatch_size
+    n_mb = cfg.num_minibatches
+    local_batch, mb_size = cfg.batch_size // n_dev, cfg.minibatch_size // n_dev
+    mean = (lambda x: jax.lax.pmean(x, axis)) if axis else (lambda x: x)  # noqa: E731
+    total = (lambda x: jax.lax.psum(x, axis)) if axis else (lambda x: x)  # noqa: E731
 
     def init(key: jax.Array) -> TrainState:
         key, env_key, pi_key, v_key = jax.random.split(key, 4)
@@ -140,7 +223,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
         obs = see(stats, mb.obs)
         mean, log_std = networks.policy.apply(params["policy"], obs)
         values = networks.value.apply(params["value"], obs)
-        adv = losses.normalize_advantages(mb.advantage) if cfg.normalize_advantages else mb.advantage
+        adv = losses.normalize_advantages(mb.advantage, axis_name=axis) if cfg.normalize_advantages else mb.advantage
         return losses.ppo_loss(
             log_prob=networks.box.log_prob(mean, log_std, mb.raw_action),
             old_log_prob=mb.log_prob,
@@ -159,6 +242,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
 
     def sgd_step(params: Params, opt_state: Any, mb: Batch, stats: RunningStats, hp: Hyperparams, lr: jax.Array):
         (_, metrics), grads = grad_fn(params, mb, stats, hp)
+        grads, metrics = mean(grads), mean(metrics)  # the whole minibatch's, on every device
         updates, opt_state = _optimizer(hp.max_grad_norm, cfg.adam_eps).update(grads, opt_state, params)
         params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
         return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}
@@ -185,7 +269,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
 
         def epoch(carry, epoch_key):
             params, opt_state, stopped = carry
-            perm = jax.random.permutation(epoch_key, cfg.batch_size)
+            perm = jax.random.permutation(epoch_key, local_batch)
             mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), batch)
             (params, opt_state, _), (m, applied) = jax.lax.scan(minibatch, (params, opt_state, stopped), mbs)
             n = jnp.maximum(applied.sum(), 1.0)
@@ -205,6 +289,9 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
     def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
         hp = state.hparams
         key, rollout_key, update_key = jax.random.split(state.key, 3)
+        if axis:  # each device its own actions and minibatches
+            device = jax.lax.axis_index(axis)
+            rollout_key, update_key = jax.random.fold_in(rollout_key, device), jax.random.fold_in(update_key, device)
         env_state, tr, sums = rollout(state.params["policy"], state.obs_stats, state.env_state, rollout_key)
 
         values = networks.value.apply(state.params["value"], see(state.obs_stats, tr.obs))
@@ -212,34 +299,49 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
         advantages, returns = compute_gae(
             tr.reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
         )
-        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
+        flat = lambda x: x.reshape((local_batch,) + x.shape[2:])  # noqa: E731
         batch = Batch(
             flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(values), flat(advantages), flat(returns)
         )
 
         lr = current_learning_rate(hp, state.iteration)
         params, opt_state, train_metrics = update(state, batch, lr, update_key)
-        obs_stats = update_stats(state.obs_stats, tr.obs) if cfg.normalize_observations else state.obs_stats
+        obs_stats = update_stats(state.obs_stats, tr.obs, axis) if cfg.normalize_observations else state.obs_stats
 
         steps = jnp.float32(cfg.batch_size)
         metrics = {f"train/{k}": v for k, v in train_metrics.items()}
         metrics["train/learning_rate"] = lr
         metrics["train/param_norm"] = optax.global_norm(params)
-        metrics["train/value_mean"] = values.mean()
-        metrics["train/return_target_mean"] = returns.mean()
+        metrics["train/value_mean"] = mean(values.mean())
+        metrics["train/return_target_mean"] = mean(returns.mean())
+        sums = total(sums)
         metrics["episode/count"] = sums.count
         metrics["episode/return"] = sums.return_sum / jnp.maximum(sums.count, 1.0)
         metrics["episode/length"] = sums.length_sum / jnp.maximum(sums.count, 1.0)
-        metrics["rollout/reward"] = tr.reward.mean()
-        metrics["rollout/terminated"] = tr.terminated.mean()
-        metrics["rollout/truncated"] = tr.truncated.mean()
+        metrics["rollout/reward"] = mean(tr.reward.mean())
+        metrics["rollout/terminated"] = mean(tr.terminated.mean())
+        metrics["rollout/truncated"] = mean(tr.truncated.mean())
         metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
         new_state = TrainState(params, opt_state, obs_stats, env_state, key, state.iteration + 1, hp)
         return new_state, metrics
 
-    def chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+    def local_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
         """``iterations_per_chunk`` iterations; metrics stacked along a leading axis."""
         return jax.lax.scan(lambda s, _: iteration(s), state, None, length=cfg.iterations_per_chunk)
 
-    names = tuple(sorted(jax.eval_shape(iteration, jax.eval_shape(init, jax.random.PRNGKey(0)))[1]))
-    return Trainer(cfg, env, networks, init, iteration, chunk, names)
+    state_shape = jax.eval_shape(init, jax.random.PRNGKey(0))
+    if axis:
+        specs = state_specs(state_shape)
+        # check_vma=False: MJX's solver has lax.cond branches whose outputs differ in
+        # their varying-axis types; every output here is made device-invariant by pmean.
+        chunk = jax.shard_map(
+            local_chunk,
+            mesh=Mesh(np.array(devices), (AXIS,)),
+            in_specs=(specs,),
+            out_specs=(specs, PartitionSpec()),
+            check_vma=False,
+        )
+    else:
+        chunk = local_chunk
+    names = tuple(sorted(jax.eval_shape(chunk, state_shape)[1]))
+    return Trainer(cfg, env, networks, init, iteration, chunk, names, devices)
