@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.sharding import Mesh, PartitionSpec
+from test_trainer import SMALL as CFG  # the same small PointMass config
 
 import ppo_jax
 from ppo_jax import TrainConfig, losses
@@ -21,18 +22,6 @@ from ppo_jax.normalize import RunningStats
 from ppo_jax.normalize import update as update_stats
 
 pytestmark = pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
-
-CFG = dict(
-    env="pointmass",
-    num_envs=16,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=3,
-    num_eval_envs=8,
-    progress=False,
-    output_dir=None,
-)
 
 
 def sharded(fn, in_specs, out_specs):
