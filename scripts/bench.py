@@ -162,7 +162,7 @@ def over_devices(trainer: Trainer, fn: Callable[..., Any]) -> Callable[..., Any]
         in_specs = (split, whole) + (whole,) * len(args)
         return jax.shard_map(
             local,
-            mesh=Mesh(np.array(trainer.devices), (AXIS,)),
+            mesh=trainer.mesh,
             in_specs=in_specs,
             out_specs=(split, whole, whole),
             check_vma=False,  # MJX's solver: lax.cond branches of differing varying-axis types
@@ -181,7 +181,7 @@ def compile_timed(trainer: Trainer, fn: Callable[..., Any], env_state: Any, *arg
     """
     options: dict[str, Any] = {"donate_argnums": 0}
     if len(trainer.devices) > 1:
-        mesh = Mesh(np.array(trainer.devices), (AXIS,))
+        mesh = trainer.mesh
         split = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec(AXIS)), env_state)
         whole = NamedSharding(mesh, PartitionSpec())
         options["out_shardings"] = (split, whole, whole)

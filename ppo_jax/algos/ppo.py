@@ -121,12 +121,16 @@ class Trainer:
     metric_names: tuple[str, ...]
     devices: tuple[Any, ...]  # the chunk runs on these; the env batch is split over them
 
+    @property
+    def mesh(self) -> Mesh:
+        """The one-axis (:data:`AXIS`) mesh of :attr:`devices` the chunk's ``shard_map`` uses."""
+        return device_mesh(self.devices)
+
     def shardings(self, state: TrainState) -> Any:
         """The placement of every leaf of ``state`` the chunk works on: the env
         states split along the env axis over :attr:`devices`, the rest replicated."""
-        mesh = Mesh(np.array(self.devices), (AXIS,))
-        specs = state_specs(state)
-        return jax.tree.map(lambda spec: NamedSharding(mesh, spec), specs)
+        mesh = self.mesh
+        return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
 
     def compile_chunk(self, state: TrainState) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
         """``chunk`` compiled ahead of time for states laid out like ``state`` (donated).
@@ -138,7 +142,7 @@ class Trainer:
         if len(self.devices) == 1:
             return jax.jit(self.chunk, donate_argnums=0).lower(state).compile()
         shardings = self.shardings(state)
-        replicated = NamedSharding(Mesh(np.array(self.devices), (AXIS,)), PartitionSpec())
+        replicated = NamedSharding(self.mesh, PartitionSpec())
         fn = jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
         return fn.lower(state).compile()
 
@@ -154,6 +158,11 @@ class Trainer:
 AXIS = "envs"
 
 
+def device_mesh(devices: tuple[Any, ...]) -> Mesh:
+    """The one-axis mesh of ``devices`` along :data:`AXIS`."""
+    return Mesh(np.array(devices), (AXIS,))
+
+
 def state_specs(state: TrainState) -> TrainState:
     """``PartitionSpec`` of every leaf: the env axis of ``env_state`` on :data:`AXIS`."""
     split, whole = PartitionSpec(AXIS), PartitionSpec()
@@ -162,8 +171,8 @@ def state_specs(state: TrainState) -> TrainState:
 
 
 def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
-    """The devices of ``cfg.num_devices`` (``None``: every local device), checked
-    against the sizes: each must get a whole share of the envs and of each minibatch."""
+    """The devices of ``cfg.num_devices`` (``None``: as many local devices as give each
+    a whole share of the envs and of each minibatch); refuses more than are visible."""
     available = jax.local_devices()
     n = len(available) if cfg.num_devices is None else cfg.num_devices
     if n > len(available):
@@ -174,11 +183,7 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     if cfg.num_devices is None:  # the largest count that divides the sizes
         while n > 1 and (cfg.num_envs % n or cfg.minibatch_size % n):
             n -= 1
-    if cfg.num_envs % n or cfg.minibatch_size % n:
-        raise ValueError(
-            f"num_devices={n} must divide num_envs={cfg.num_envs} and the minibatch size "
-            f"{cfg.minibatch_size} (num_envs*unroll_length/num_minibatches); change num_envs or num_devices"
-        )
+    # An explicit count that does not divide the sizes is refused by TrainConfig's validation.
     return tuple(available[:n])
 
 
@@ -336,7 +341,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
         # their varying-axis types; every output here is made device-invariant by pmean.
         chunk = jax.shard_map(
             local_chunk,
-            mesh=Mesh(np.array(devices), (AXIS,)),
+            mesh=device_mesh(devices),
             in_specs=(specs,),
             out_specs=(specs, PartitionSpec()),
             check_vma=False,
