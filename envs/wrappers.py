@@ -155,6 +155,8 @@ class AutoResetState:
     """
 
     inner: Any
+    pool: Any  # the state each environment's next episode starts from (drawn ahead by ``refresh``)
+    used: jax.Array  # bool[B]: the pool entry started an episode since the last ``refresh``
     key: jax.Array  # uint32[B, 2]: each environment's reset keys are drawn from its own
     reward: jax.Array  # [B]
     terminated: jax.Array  # bool[B]
@@ -184,40 +186,55 @@ def _select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
 class AutoReset(Wrapper):
     """Resets finished episodes of a batched env, keeping the real final obs.
 
-    Each reset draws a fresh key, so episodes start from new random states.
+    Reset states are drawn ahead: the state keeps a pool of one fresh reset
+    state per environment, and a step where an episode ends copies that
+    environment's entry in (a select, no physics). :meth:`refresh` draws new
+    entries for the environments that used theirs; the rollout calls it once
+    per rollout, so the batch-wide reset (for MJX tasks a ``mjx.forward`` of
+    every environment) runs at most once per rollout instead of on every step
+    where some episode ends, and not at all while no episode ended. Each
+    entry comes from a fresh key, so episodes start from new random states;
+    an environment whose episode ends twice between two refreshes starts both
+    from the same state.
+
     Every environment draws its keys from its own stream, so every leaf of the
     state is batched (the env axis first) and a slice of the batch is a valid
     state of a smaller batch: the trainer shards the batch over devices that way.
-    The reset runs only on steps where some episode ended (``lax.cond`` on the
-    whole batch), so long synchronised episodes pay for it rarely.
     """
 
     def __init__(self, env: Batch):
         super().__init__(env)
 
     def reset(self, key: jax.Array) -> AutoResetState:
-        key, reset_key = jax.random.split(key)
+        key, reset_key, pool_key = jax.random.split(key, 3)
         inner = self.env.reset(reset_key)
+        pool = self.env.reset(pool_key)
         key = jax.random.split(key, self.num_envs)
         zeros = jnp.zeros(self.num_envs, jnp.float32)
         flags = jnp.zeros(self.num_envs, bool)
         metrics = {k: jnp.zeros_like(v) for k, v in inner.metrics.items()}
-        return AutoResetState(inner, key, zeros, flags, flags, inner.obs, metrics)
+        return AutoResetState(inner, pool, flags, key, zeros, flags, flags, inner.obs, metrics)
+
+    def refresh(self, state: AutoResetState) -> AutoResetState:
+        """Draws new pool entries where they were used; costs nothing when none was."""
+        keys = jax.vmap(jax.random.split)(state.key)  # [B, 2, 2]
+        key, reset_keys = keys[:, 0], keys[:, 1]
+
+        def draw(pool: Any) -> Any:
+            return _select(state.used, self.env.reset_each(reset_keys), pool)
+
+        pool = jax.lax.cond(jnp.any(state.used), draw, lambda p: p, state.pool)
+        return state.replace(pool=pool, used=jnp.zeros_like(state.used), key=key)
 
     def step(self, state: AutoResetState, action: jax.Array) -> AutoResetState:
         stepped = self.env.step(state.inner, action)
         done = stepped.terminated | stepped.truncated
-        keys = jax.vmap(jax.random.split)(state.key)  # [B, 2, 2]
-        key, reset_keys = keys[:, 0], keys[:, 1]
-
-        def reset_done(s: Any) -> Any:
-            fresh = self.env.reset_each(reset_keys)
-            return _select(done, fresh, s)
-
-        inner = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, stepped)
+        inner = jax.lax.cond(jnp.any(done), lambda s: _select(done, state.pool, s), lambda s: s, stepped)
         return AutoResetState(
             inner=inner,
-            key=key,
+            pool=state.pool,
+            used=state.used | done,
+            key=state.key,
             reward=stepped.reward,
             terminated=stepped.terminated,
             truncated=stepped.truncated,
@@ -263,6 +280,10 @@ class EpisodeStats(Wrapper):
         izeros = jnp.zeros(self.num_envs, jnp.int32)
         flags = jnp.zeros(self.num_envs, bool)
         return EpisodeStatsState(inner, zeros, izeros, flags, zeros, izeros)
+
+    def refresh(self, state: EpisodeStatsState) -> EpisodeStatsState:
+        """:meth:`AutoReset.refresh` of the wrapped state."""
+        return state.replace(inner=self.env.refresh(state.inner))
 
     def step(self, state: EpisodeStatsState, action: jax.Array) -> EpisodeStatsState:
         inner = self.env.step(state.inner, action)

@@ -76,6 +76,7 @@ def make_rollout(env: Any, networks: Networks, unroll_length: int, normalize_obs
         return (nxt, key), (tr, sums)
 
     def rollout(policy_params: Any, stats: RunningStats, env_state: Any, key: jax.Array):
+        env_state = env.refresh(env_state)  # reset states for this rollout's episode ends
         (env_state, _), (transitions, sums) = jax.lax.scan(
             lambda c, x: step(c, x, policy_params, stats), (env_state, key), None, length=unroll_length
         )

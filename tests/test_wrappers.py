@@ -32,6 +32,9 @@ class Counter(Env):
         )
 
 
+UNROLL = 4  # steps between two ``refresh`` calls, as in a rollout
+
+
 @pytest.fixture(scope="module")
 def trajectory():
     num_envs, steps = 16, 40
@@ -53,7 +56,14 @@ def trajectory():
             s2.metrics["reward_action"],
         )
 
-    _, out = jax.jit(lambda k: jax.lax.scan(body, env.reset(k), actions))(jax.random.PRNGKey(0))
+    def unroll(s, a):
+        return jax.lax.scan(body, env.refresh(s), a)
+
+    def run(k):
+        _, out = jax.lax.scan(unroll, env.reset(k), actions.reshape((-1, UNROLL) + actions.shape[1:]))
+        return jax.tree.map(lambda x: x.reshape((steps,) + x.shape[2:]), out)
+
+    out = jax.jit(run)(jax.random.PRNGKey(0))
     return [np.asarray(x) for x in out] + [np.asarray(actions)[..., 0]]
 
 
@@ -77,6 +87,33 @@ def test_truncation_and_termination_flags(trajectory):
 def test_resets_draw_new_initial_states(trajectory):
     obs, done = trajectory[1], trajectory[4] | trajectory[5]
     assert len(np.unique(obs[..., 1][done])) > 3
+    # The same environment starts later episodes from new draws (refreshed between unrolls).
+    redrawn = [len(np.unique(obs[:, b, 1][done[:, b]])) > 1 for b in range(obs.shape[1])]
+    assert sum(redrawn) > obs.shape[1] // 2
+
+
+def test_refresh_redraws_exactly_the_used_reset_states():
+    env = envs.wrap_for_training(Counter(), 64)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    for _ in range(2):  # episodes that terminate after 2 steps end here; the limit is 5
+        s = jax.jit(env.step)(s, jnp.zeros((64, 1)))
+    ended, before = np.asarray(s.completed), s.inner.pool
+    np.testing.assert_array_equal(np.asarray(s.inner.used), ended)
+    assert 0 < ended.sum() < 64
+    # Each ended episode restarted from its pool entry.
+    np.testing.assert_array_equal(np.asarray(s.obs)[ended], np.asarray(before.obs)[ended])
+    after = jax.jit(env.refresh)(s).inner
+    assert not np.asarray(after.used).any()
+    new_phys, old_phys = np.asarray(after.pool.inner.physics), np.asarray(before.inner.physics)
+    np.testing.assert_array_equal(new_phys[~ended], old_phys[~ended])  # untouched where unused
+    old_ids, new_ids = (np.asarray(p.inner.key) for p in (before, after.pool))
+    assert (new_ids[ended] != old_ids[ended]).any(axis=-1).all()  # a new draw where used
+    np.testing.assert_array_equal(new_ids[~ended], old_ids[~ended])
+    np.testing.assert_array_equal(np.asarray(after.pool.steps), 0)
+    # With nothing used, a refresh changes no reset state.
+    again = jax.jit(env.refresh)(jax.jit(env.refresh)(s)).inner.pool
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(after.pool), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_episode_statistics(trajectory):
