@@ -41,7 +41,10 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   env steps, i.e. the work of one of our chunks, and ``--iterations`` epochs are
   timed, so both trainers are timed on the same number of env steps.
   ``brax_compile_s`` is the first epoch's time minus a steady epoch's time
-  (compile + one epoch of work, minus one epoch of work).
+  (compile + one epoch of work, minus one epoch of work). Brax is skipped, with
+  the reason in ``brax_skipped``, where it would vmap more than the task's
+  ``max_vmap`` envs per device in one call: XLA:CPU stalls there (see
+  docs/BENCHMARKS.md), so the command would never finish.
 - ``trainer_over_raw`` = trainer / raw (the fraction of the bare env rate the
   trainer keeps); ``trainer_over_brax`` = trainer / brax (above 1: ours is faster).
 - ``peak_rss_mb``: the process's peak resident memory so far
@@ -67,7 +70,7 @@ hidden): Brax's policy is a tanh-squashed Gaussian (ours clips unless
 lecun-uniform weights (ours orthogonal), Adam's epsilon is optax's default
 (ours ``adam_eps``), there is no ``target_kl`` or ``anneal_lr``, truncated
 episodes are not bootstrapped, and its auto-reset restores each env's first
-state instead of drawing a new one.
+state, where ours draws new reset states once per rollout for the envs that used theirs.
 """
 
 from __future__ import annotations
@@ -219,6 +222,7 @@ def measure_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) ->
             return s, s.reward.sum()
 
         key, sub = jax.random.split(key)
+        env_state = env.refresh(env_state)  # as the rollout does: reset states once per unroll
         env_state, rewards = jax.lax.scan(body, env_state, jax.random.split(sub, cfg.unroll_length))
         return env_state, key, rewards.sum()
 
@@ -355,6 +359,20 @@ def brax_env(task: envs.Env) -> Any:
     return TaskAsBraxEnv()
 
 
+def brax_stalls(task: envs.Env, per_device: int) -> str | None:
+    """Why Brax's PPO would stall at ``per_device`` envs per device, or ``None``.
+
+    Brax vmaps all of a device's environments in one call. From about the task's
+    ``max_vmap`` (``envs.mujoco.MjxEnv.max_vmap``) environments per call, MJX's
+    batched LAPACK Cholesky waits forever on XLA:CPU's busy thread pool (see
+    docs/BENCHMARKS.md); ours steps such batches in groups, Brax cannot.
+    """
+    limit = getattr(task.unwrapped, "max_vmap", None)
+    if limit is None or per_device <= limit:
+        return None
+    return f"{per_device} envs per device in one vmap, above the task's max_vmap {limit}, stall XLA:CPU"
+
+
 def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) -> Row:
     """Brax's PPO with ``cfg``'s hyperparameters; ``epochs`` timed epochs after a first (compiling) one."""
     with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
@@ -459,10 +477,13 @@ def measure(
         ("rollout", lambda: measure_rollout(trainer, task, key, calls)),
         ("trainer", lambda: measure_trainer(trainer, key, iterations)),
     ]
-    if brax:
+    stall = brax_stalls(task, num_envs // n_dev) if brax else None
+    if brax and not stall:
         phases.append(("brax", lambda: measure_brax(cfg, task, n_dev, iterations)))
     else:
-        row.update(brax_steps_per_s=None, brax_compile_s=None)
+        row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=stall or "--no-brax")
+        if stall:
+            print(f"[{env} {num_envs}] Brax skipped: {stall}", flush=True)
     for name, run in phases:
         print(f"[{env} {num_envs}] {name} ...", flush=True)
         row.update(run())
