@@ -1,0 +1,335 @@
+"""Wall time to a Gymnasium-scored HalfCheetah-v5 return: ppo_jax, Brax's PPO and Stable-Baselines3 PPO.
+
+    python scripts/time_to_result.py [--trainers ppo_jax brax sb3] [--target 1500] [--budget-min 20]
+        [--episodes 5] [--seed 0] [--json PATH] [--ppo-jax KEY=VALUE ...]
+
+Needs the ``bench`` extra for ``sb3`` (``pip install torch==2.13.0`` first on a
+CPU-only machine, then ``pip install -e '.[bench]'``).
+
+The trainers run one after another, each in its own child process, on the same
+machine. Each child's clock starts when the child starts (imports and compiling
+included) and is stopped while it scores. Training stops at the first score
+at or above ``--target``, or at the first score after ``--budget-min`` minutes
+of training time.
+
+Scoring is the same for all three: the deterministic policy (the Gaussian's
+mean, with the trainer's observation normaliser) plays ``--episodes`` episodes
+of ``gymnasium.make("HalfCheetah-v5")``, native MuJoCo with the file's own
+solver, from reset seeds ``10_000 + i``; the score is the mean undiscounted
+return. The target 1500 is CleanRL's PPO at 1M steps.
+
+Settings, each trainer's own recommended ones for HalfCheetah:
+
+- ``ppo_jax``: the ``halfcheetah`` preset (``ppo_jax.preset("halfcheetah")``:
+  256 envs on MJX split over the host devices, unroll 32, 8 minibatches, 4
+  epochs), no cache of compiled programs, scored after every compiled chunk
+  (81,920 env steps). The chunk is driven directly (``Trainer.chunk``), without
+  the CLI's MJX evaluations, logs and checkpoints.
+- ``brax``: Brax's published HalfCheetah PPO settings (unroll 20, batch 512 x
+  32 minibatches, 8 epochs, discount 0.95, learning rate 3e-4, entropy 1e-3,
+  observation normalisation) on our MJX ``halfcheetah`` task, with one change:
+  1024 envs instead of 2048, because 1024 envs per device in one vmap stall
+  XLA:CPU (see docs/BENCHMARKS.md); each update still sees the same 16,384
+  unrolls. ``num_evals`` only sets how often it is scored (every training
+  step, 327,680 env steps); Brax's own evaluations are off.
+- ``sb3``: the RL Baselines3 Zoo hyperparameters for PPO on HalfCheetah (one
+  env, ``VecNormalize``, n_steps 512, batch 64, 20 epochs, gamma 0.98, lr
+  2.0633e-5, 256x256 ReLU networks, log-std init -2) on the native Gymnasium
+  env, scored every 20,480 env steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+START = time.perf_counter()  # the child's clock: before jax, torch or MuJoCo are imported
+
+TRAINERS = ("ppo_jax", "brax", "sb3")
+ENV_ID = "HalfCheetah-v5"
+SCORE_SEED = 10_000
+
+
+class Stop(Exception):
+    """Raised from a trainer's callback to end its training."""
+
+
+class Run:
+    """The clock, the scores so far and the stopping rule of one child."""
+
+    def __init__(self, name: str, target: float, budget_s: float, episodes: int):
+        import gymnasium
+
+        self.name, self.target, self.budget_s, self.episodes = name, target, budget_s, episodes
+        self.env = gymnasium.make(ENV_ID)
+        self.scoring_s = 0.0
+        self.scores: list[dict[str, float]] = []
+        self.overrides: list[str] = []
+
+    def train_s(self) -> float:
+        """Seconds since the child started, less the time spent scoring."""
+        return time.perf_counter() - START - self.scoring_s
+
+    def score(self, env_steps: int, policy: Callable[[np.ndarray], np.ndarray]) -> bool:
+        """Scores ``policy``; returns True when training should stop."""
+        from ppo_jax.evaluate import play_gymnasium
+
+        train_s = self.train_s()
+        t0 = time.perf_counter()
+        returns, _ = play_gymnasium(policy, self.env, self.episodes, SCORE_SEED)
+        self.scoring_s += time.perf_counter() - t0
+        self.scores.append({"train_s": train_s, "env_steps": int(env_steps), "score": float(np.mean(returns))})
+        print(
+            f"[{self.name}] {train_s / 60:6.2f} min  {env_steps:>11,} env steps  score {np.mean(returns):9.2f}",
+            file=sys.stderr,
+            flush=True,
+        )
+        return bool(np.mean(returns) >= self.target) or (env_steps > 0 and train_s >= self.budget_s)
+
+    def result(self) -> dict[str, Any]:
+        hit = next((s for s in self.scores if s["score"] >= self.target), None)
+        best = max(self.scores, key=lambda s: s["score"])
+        return {
+            "trainer": self.name,
+            "overrides": self.overrides,
+            "target": self.target,
+            "reached": hit is not None,
+            "train_s_to_target": hit["train_s"] if hit else None,
+            "env_steps_to_target": hit["env_steps"] if hit else None,
+            "best_score": best["score"],
+            "best_at_env_steps": best["env_steps"],
+            "train_s_total": self.scores[-1]["train_s"],
+            "env_steps_total": self.scores[-1]["env_steps"],
+            "scoring_s": self.scoring_s,
+            "budget_s": self.budget_s,
+            "scores": self.scores,
+        }
+
+
+# ---------------------------------------------------------------------------- the three trainers
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["gamma=0.98", "policy_hidden=[256,256]"]`` -> TrainConfig overrides (JSON values, else strings)."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--ppo-jax takes KEY=VALUE pairs, got {pair!r}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        out[key] = tuple(parsed) if isinstance(parsed, list) else parsed
+    return out
+
+
+def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any]) -> None:
+    import ppo_jax  # sets up one XLA:CPU host device per core before jax starts
+
+    # isort: split
+
+    import jax
+
+    from ppo_jax.runner import deterministic_policy
+
+    cfg = ppo_jax.preset("halfcheetah", output_dir=None, progress=False, seed=seed, **overrides)
+    trainer = ppo_jax.make_train(cfg)
+    state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(cfg.seed)))
+    chunk = trainer.compile_chunk(state)
+    if run.score(0, deterministic_policy(trainer, state)):
+        return
+    while True:
+        state, metrics = chunk(state)
+        jax.block_until_ready(state)
+        if run.score(int(state.iteration) * cfg.batch_size, deterministic_policy(trainer, state)):
+            return
+
+
+BRAX_HALFCHEETAH = dict(
+    num_timesteps=50_000_000,
+    episode_length=1000,
+    action_repeat=1,
+    unroll_length=20,
+    num_minibatches=32,
+    num_updates_per_batch=8,
+    discounting=0.95,
+    learning_rate=3e-4,
+    entropy_cost=1e-3,
+    batch_size=512,
+    normalize_observations=True,
+    reward_scaling=1.0,
+)
+
+
+def run_brax(run: Run, seed: int, num_envs: int = 1024) -> None:
+    import ppo_jax  # noqa: F401  (one XLA:CPU host device per core, as for ours)
+
+    # isort: split
+
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench import brax_env, install_device_put_shims
+
+    with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
+        from brax.training.agents.ppo import train as brax_ppo
+    install_device_put_shims(getattr(brax_ppo, "_PMAP_AXIS_NAME", "i"))
+
+    task = envs.make("halfcheetah")
+    low, high = np.asarray(task.action_low), np.asarray(task.action_high)
+    hp = dict(BRAX_HALFCHEETAH)
+    per_step = hp["batch_size"] * hp["num_minibatches"] * hp["unroll_length"]
+    num_evals = -(-hp["num_timesteps"] // per_step) + 1  # one training step per epoch, scored after each
+
+    def params_fn(step: int, make_policy: Callable[..., Any], params: Any) -> None:
+        act = jax.jit(make_policy(params, deterministic=True))
+        key = jax.random.PRNGKey(0)
+
+        def policy(obs: np.ndarray) -> np.ndarray:
+            a = np.asarray(act(jnp.asarray(obs)[None], key)[0][0])
+            return low + (a + 1.0) * 0.5 * (high - low)  # as brax_env maps Brax's [-1, 1] actions
+
+        if run.score(step, policy):
+            raise Stop
+
+    with contextlib.suppress(Stop):
+        brax_ppo.train(
+            environment=brax_env(task),
+            num_envs=num_envs,
+            seed=seed,
+            num_evals=num_evals,
+            run_evals=False,
+            num_eval_envs=1,
+            policy_params_fn=params_fn,
+            max_devices_per_host=len(jax.devices()),
+            **hp,
+        )
+
+
+SB3_HALFCHEETAH = dict(
+    n_steps=512,
+    batch_size=64,
+    gamma=0.98,
+    learning_rate=2.0633e-05,
+    ent_coef=0.000401762,
+    clip_range=0.1,
+    n_epochs=20,
+    gae_lambda=0.92,
+    max_grad_norm=0.8,
+    vf_coef=0.58096,
+)
+
+
+def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+    from torch import nn
+
+    env = VecNormalize(make_vec_env(ENV_ID, n_envs=1, seed=seed))
+    model = PPO(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        device="cpu",
+        policy_kwargs=dict(
+            log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[256, 256], vf=[256, 256])
+        ),
+        **SB3_HALFCHEETAH,
+    )
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return model.predict(env.normalize_obs(obs), deterministic=True)[0]
+
+    if run.score(0, policy):
+        return
+    while True:
+        model.learn(score_every, reset_num_timesteps=False)
+        if run.score(model.num_timesteps, policy):
+            return
+
+
+# ---------------------------------------------------------------------------- driver
+
+
+def child(name: str, args: argparse.Namespace) -> None:
+    run = Run(name, args.target, args.budget_min * 60, args.episodes)
+    run.overrides = args.ppo_jax if name == "ppo_jax" else []
+    if name == "ppo_jax":
+        run_ppo_jax(run, args.seed, parse_overrides(args.ppo_jax))
+    else:
+        {"brax": run_brax, "sb3": run_sb3}[name](run, args.seed)
+    print("RESULT " + json.dumps(run.result()), flush=True)
+
+
+def fmt_row(r: dict[str, Any]) -> str:
+    if r.get("error"):
+        return f"{r['trainer']:>8}  failed: {r['error']}"
+    to = (
+        f"{r['train_s_to_target'] / 60:6.2f} min at {r['env_steps_to_target']:>10,} steps"
+        if r["reached"]
+        else f"not reached in {r['train_s_total'] / 60:.1f} min / {r['env_steps_total']:,} steps"
+    )
+    return f"{r['trainer']:>8}  {to}  (best {r['best_score']:.1f} at {r['best_at_env_steps']:,} steps)"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trainers", nargs="+", choices=TRAINERS, default=list(TRAINERS))
+    parser.add_argument("--target", type=float, default=1500.0, help="Gymnasium return to reach")
+    parser.add_argument("--budget-min", type=float, default=20.0, help="training minutes per trainer at most")
+    parser.add_argument("--episodes", type=int, default=5, help="Gymnasium episodes per score")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", help="write the results (a list, one object per trainer) here")
+    parser.add_argument(
+        "--ppo-jax",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides of ppo_jax's halfcheetah preset, e.g. init_log_std=-1 gamma=0.98",
+    )
+    parser.add_argument("--child", choices=TRAINERS, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.episodes < 1 or args.budget_min <= 0:
+        parser.error("--episodes must be >= 1 and --budget-min > 0")
+    if args.child:
+        child(args.child, args)
+        return
+
+    print(f"{platform.node()} ({os.cpu_count()} CPUs); target {args.target} on {ENV_ID}", flush=True)
+    passed = ["--target", str(args.target), "--budget-min", str(args.budget_min)]
+    passed += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--ppo-jax", *args.ppo_jax]
+    rows: list[dict[str, Any]] = []
+    for name in args.trainers:
+        proc = subprocess.run(
+            [sys.executable, __file__, *passed, "--child", name], stdout=subprocess.PIPE, text=True, check=False
+        )
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+        if proc.returncode or not lines:
+            rows.append({"trainer": name, "error": f"exit code {proc.returncode}"})
+        else:
+            rows.append(json.loads(lines[-1][len("RESULT ") :]))
+        print(fmt_row(rows[-1]), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=2))
+    print("\n" + "\n".join(fmt_row(r) for r in rows))
+
+
+if __name__ == "__main__":
+    main()
