@@ -1,7 +1,7 @@
 """Wall time to a Gymnasium-scored HalfCheetah-v5 return: ppo_jax, Brax's PPO and Stable-Baselines3 PPO.
 
     python scripts/time_to_result.py [--trainers ppo_jax brax sb3] [--target 1500] [--budget-min 20]
-        [--episodes 5] [--seed 0] [--json PATH] [--ppo-jax KEY=VALUE ...]
+        [--episodes 5] [--seed 0] [--json PATH] [--cache] [--ppo-jax KEY=VALUE ...]
 
 Needs the ``bench`` extra for ``sb3`` (``pip install torch==2.13.0`` first on a
 CPU-only machine, then ``pip install -e '.[bench]'``).
@@ -22,7 +22,8 @@ Settings, each trainer's own recommended ones for HalfCheetah:
 
 - ``ppo_jax``: the ``halfcheetah`` preset (``ppo_jax.preset("halfcheetah")``:
   256 envs on MJX split over the host devices, unroll 32, 8 minibatches, 4
-  epochs), no cache of compiled programs, scored after every compiled chunk
+  epochs), compiled from scratch unless ``--cache`` (the CLI's persistent
+  compilation cache, at ``$PPO_JAX_CACHE``), scored after every compiled chunk
   (81,920 env steps). The chunk is driven directly (``Trainer.chunk``), without
   the CLI's MJX evaluations, logs and checkpoints.
 - ``brax``: Brax's published HalfCheetah PPO settings (unroll 20, batch 512 x
@@ -136,7 +137,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
-def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any]) -> None:
+def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool) -> None:
     import ppo_jax  # sets up one XLA:CPU host device per core before jax starts
 
     # isort: split
@@ -144,6 +145,10 @@ def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any]) -> None:
     import jax
 
     from ppo_jax.runner import deterministic_policy
+    from ppo_jax.train import enable_compilation_cache
+
+    if cache:  # as `python -m ppo_jax.train` does
+        enable_compilation_cache()
 
     cfg = ppo_jax.preset("halfcheetah", output_dir=None, progress=False, seed=seed, **overrides)
     trainer = ppo_jax.make_train(cfg)
@@ -272,7 +277,7 @@ def child(name: str, args: argparse.Namespace) -> None:
     run = Run(name, args.target, args.budget_min * 60, args.episodes)
     run.overrides = args.ppo_jax if name == "ppo_jax" else []
     if name == "ppo_jax":
-        run_ppo_jax(run, args.seed, parse_overrides(args.ppo_jax))
+        run_ppo_jax(run, args.seed, parse_overrides(args.ppo_jax), args.cache)
     else:
         {"brax": run_brax, "sb3": run_sb3}[name](run, args.seed)
     print("RESULT " + json.dumps(run.result()), flush=True)
@@ -298,6 +303,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write the results (a list, one object per trainer) here")
     parser.add_argument(
+        "--cache",
+        action="store_true",
+        help="ppo_jax uses the persistent compilation cache, as its CLI does (a second run skips compiling)",
+    )
+    parser.add_argument(
         "--ppo-jax",
         nargs="*",
         default=[],
@@ -315,6 +325,7 @@ def main() -> None:
     print(f"{platform.node()} ({os.cpu_count()} CPUs); target {args.target} on {ENV_ID}", flush=True)
     passed = ["--target", str(args.target), "--budget-min", str(args.budget_min)]
     passed += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--ppo-jax", *args.ppo_jax]
+    passed += ["--cache"] if args.cache else []
     rows: list[dict[str, Any]] = []
     for name in args.trainers:
         proc = subprocess.run(
