@@ -10,7 +10,7 @@ The trainers run one after another, each in its own child process, on the same
 machine. Each child's clock starts when the child starts (imports and compiling
 included) and is stopped while it scores. Training stops at the first score
 at or above ``--target``, or at the first score after ``--budget-min`` minutes
-of training time.
+of training time (each trainer trains at least once).
 
 Scoring is the same for all three: the deterministic policy (the Gaussian's
 mean, with the trainer's observation normaliser) plays ``--episodes`` episodes
