@@ -70,14 +70,14 @@ class Stop(Exception):
 class Run:
     """The clock, the scores so far and the stopping rule of one child."""
 
-    def __init__(self, name: str, target: float, budget_s: float, episodes: int):
+    def __init__(self, name: str, target: float, budget_s: float, episodes: int, overrides: list[str]):
         import gymnasium
 
         self.name, self.target, self.budget_s, self.episodes = name, target, budget_s, episodes
+        self.overrides = overrides  # ppo_jax's --ppo-jax pairs, recorded with the result
         self.env = gymnasium.make(ENV_ID)
         self.scoring_s = 0.0
         self.scores: list[dict[str, float]] = []
-        self.overrides: list[str] = []
 
     def train_s(self) -> float:
         """Seconds since the child started, less the time spent scoring."""
@@ -274,12 +274,14 @@ def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
 
 
 def child(name: str, args: argparse.Namespace) -> None:
-    run = Run(name, args.target, args.budget_min * 60, args.episodes)
-    run.overrides = args.ppo_jax if name == "ppo_jax" else []
+    overrides = args.ppo_jax if name == "ppo_jax" else []
+    run = Run(name, args.target, args.budget_min * 60, args.episodes, overrides)
     if name == "ppo_jax":
-        run_ppo_jax(run, args.seed, parse_overrides(args.ppo_jax), args.cache)
+        run_ppo_jax(run, args.seed, parse_overrides(overrides), args.cache)
+    elif name == "brax":
+        run_brax(run, args.seed)
     else:
-        {"brax": run_brax, "sb3": run_sb3}[name](run, args.seed)
+        run_sb3(run, args.seed)
     print("RESULT " + json.dumps(run.result()), flush=True)
 
 
