@@ -22,6 +22,8 @@ class HalfCheetah(MjxEnv):
     """Run forward as fast as possible on a planar cheetah."""
 
     episode_length: int = 1000
+    #: The reset observation and metrics read only qpos and qvel (see ``MjxEnv``).
+    reset_forward: bool = False
 
     def __init__(
         self,

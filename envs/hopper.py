@@ -23,6 +23,8 @@ class Hopper(MjxEnv):
     """Hop forward on one leg without falling."""
 
     episode_length: int = 1000
+    #: The reset observation and metrics read only qpos and qvel (see ``MjxEnv``).
+    reset_forward: bool = False
 
     def __init__(
         self,

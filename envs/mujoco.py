@@ -65,6 +65,16 @@ class MjxEnv(Env):
       ls_iterations: maximum line-search iterations.
     """
 
+    #: Whether a reset computes the derived quantities (``mjx.forward``). A task whose
+    #: reset observation and metrics read only ``qpos`` and ``qvel`` sets it ``False``:
+    #: ``mjx.step`` begins with a forward pass of its own, so the first step from the
+    #: reset state is the same either way (``tests/test_mjx.py`` checks it), while the
+    #: reset state's derived fields (``xpos``, ``cinert``, ...) stay as ``mjx.make_data``
+    #: leaves them (zeros). Skipping it takes a second copy of MJX's forward pass out of
+    #: every program that resets, i.e. out of the training chunk: about 5 s of compiling
+    #: on HalfCheetah (docs/BENCHMARKS.md).
+    reset_forward: bool = True
+
     def __init__(
         self,
         xml_file: str,
@@ -136,8 +146,9 @@ class MjxEnv(Env):
         qacc_warmstart: jax.Array | None = None,
         key: jax.Array | None = None,
     ) -> State:
-        """The state a reset to ``(qpos, qvel)`` gives: physics with derived quantities,
-        the reset observation and metrics, zero reward, not terminated.
+        """The state a reset to ``(qpos, qvel)`` gives: physics (with derived quantities
+        where :attr:`reset_forward`), the reset observation and metrics, zero reward, not
+        terminated.
 
         Args:
           qpos: float[nq] positions (for the Reacher, the goal is its last two).
@@ -182,7 +193,8 @@ class MjxEnv(Env):
         return int(body_id)
 
     def _init_physics(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-        """Fresh data at ``(qpos, qvel)`` with derived quantities (``mj_forward``).
+        """Fresh data at ``(qpos, qvel)``, with derived quantities (``mj_forward``) where
+        :attr:`reset_forward` asks for them.
 
         MJX's kinematics writes normalized quaternions back into ``qpos``;
         ``mj_forward`` does not, so the given ``qpos`` is put back afterwards
@@ -191,6 +203,8 @@ class MjxEnv(Env):
         qpos = jnp.asarray(qpos, jnp.float32)
         data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=qpos, qvel=jnp.asarray(qvel, jnp.float32))
+        if not self.reset_forward:
+            return data
         data = mjx.forward(self.mjx_model, data)
         return data.replace(qpos=qpos)
 

@@ -11,6 +11,11 @@ Each line compiles one program from scratch (no persistent cache):
 - ``refresh + scan``: the same scan after a refresh, as in every rollout;
 - ``trainer chunk``: the whole training chunk of the task's preset at these sizes.
 
+For a task that skips ``mjx.forward`` at reset (``reset_forward = False``:
+HalfCheetah, Hopper), the reset and the chunk are compiled a second time with
+the forward pass put back, on a second instance of the task, so that one run
+shows what skipping it saves.
+
 Compile time on XLA:CPU grows with the size of the program, so the
 differences show what each part adds.
 """
@@ -74,6 +79,17 @@ def main() -> None:
         (f"refresh + scan of {args.unroll} steps", lambda: compile_s(scan(True), state)),
         ("trainer chunk", lambda: compile_s(trainer.chunk, jax.jit(trainer.init)(key))),
     ]
+    if not task.reset_forward:
+        forced = envs.make(args.env)
+        forced.reset_forward = True
+        forced_trainer = ppo_jax.make_train(cfg, forced)
+        parts += [
+            ("Batch.reset, with mjx.forward", lambda: compile_s(envs.wrappers.Batch(forced, n).reset, key)),
+            (
+                "trainer chunk, with mjx.forward",
+                lambda: compile_s(forced_trainer.chunk, jax.jit(forced_trainer.init)(key)),
+            ),
+        ]
     print(f"{args.env}, {n} envs, 1 device, jax {jax.__version__}")
     for name, measure in parts:
         print(f"{name:>32}: {measure():5.1f} s", flush=True)

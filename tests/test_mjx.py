@@ -9,6 +9,7 @@ import pytest
 
 import envs
 import ppo_jax
+from envs.mujoco import mjx
 
 MJX_TASKS = [n for n in envs.names() if n != "pointmass"]
 OBS_SIZES = {"halfcheetah": 17, "hopper": 11, "reacher": 10, "humanoid": 348, "humanoidstandup": 348}
@@ -36,6 +37,28 @@ def test_env_contract(name, compiled_task):
         assert s.reward.shape == (n,) and s.terminated.shape == (n,) and s.terminated.dtype == jnp.bool_
     assert not np.allclose(s0.obs, s2.obs), "stepping changes the observation"
     assert not np.allclose(s0.obs[0], s0.obs[1]), "reset noise differs between environments"
+
+
+@pytest.mark.parametrize("name", ["halfcheetah", "hopper"])
+def test_reset_without_forward_steps_as_with_it(name, compiled_task):
+    """Tasks that skip ``mjx.forward`` at reset: the reset state's observation and metrics,
+    and the whole state after one step, equal bit for bit those from the reset with the forward pass."""
+    task = compiled_task(name)
+    env, n = task.env, task.batch_size
+    assert not env.reset_forward
+    s0 = task.reset(jax.random.split(jax.random.PRNGKey(3), n))
+    assert not np.any(s0.physics.xpos), "the reset skipped the forward pass"
+    forward = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d).replace(qpos=d.qpos)))
+    ref0 = s0.replace(physics=forward(s0.physics))
+    assert np.any(ref0.physics.xpos) and np.any(ref0.physics.qfrc_bias)
+    np.testing.assert_array_equal(jax.vmap(env._get_obs)(ref0.physics), s0.obs)
+    jax.tree.map(np.testing.assert_array_equal, jax.vmap(env._reset_metrics)(ref0.physics), dict(s0.metrics))
+
+    action = jax.random.uniform(jax.random.PRNGKey(4), (n, env.action_size), minval=-1.0, maxval=1.0)
+    s1, ref1 = task.step(s0, action), task.step(ref0, action)  # the same compiled step
+    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(s1)[0]]
+    for name_, a, b in zip(names, jax.tree.leaves(s1), jax.tree.leaves(ref1), strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=name_)
 
 
 def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
