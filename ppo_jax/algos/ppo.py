@@ -346,6 +346,14 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
             out_specs=(specs, PartitionSpec()),
             check_vma=False,
         )
+        # Shapes laid out as the compiled chunk's inputs are (Trainer.shardings), so that
+        # this trace is the one jit reuses when the chunk is compiled, not a second one.
+        mesh = device_mesh(devices)
+        state_shape = jax.tree.map(
+            lambda x, spec: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=NamedSharding(mesh, spec)),
+            state_shape,
+            specs,
+        )
     else:
         chunk = local_chunk
     names = tuple(sorted(jax.eval_shape(chunk, state_shape)[1]))
