@@ -29,8 +29,10 @@ physics steps each; "steady state" means after compiling and one warm-up call):
 - ``trainer_steps_per_s``: ``Trainer.chunk`` (``cfg.iterations_per_chunk``
   full PPO iterations: rollout, GAE, ``update_epochs`` x ``num_minibatches``
   Adam steps, statistics), ``--iterations`` timed chunk calls of
-  ``cfg.steps_per_chunk`` env steps each. ``trainer_compile_s`` is the
-  lower+compile time of the jitted chunk.
+  ``cfg.steps_per_chunk`` env steps each. ``trainer_compile_s`` is the time of
+  ``make_train`` (``trainer_build_s``: it traces the chunk once, for its metric
+  names, and the compile reuses that trace) plus the lower+compile time of the
+  jitted chunk, so that tracing counts, as it does in Brax's number.
 - ``cpu_over_wall``: process CPU time / wall time over the timed trainer calls
   (about 1 means one busy core, 2 means two).
 - ``brax_steps_per_s``: ``brax.training.agents.ppo.train.train`` on the same task
@@ -259,8 +261,9 @@ def measure_rollout(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int
     }
 
 
-def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int) -> Row:
-    """Compile the chunk, one warm-up chunk, then ``chunks`` timed chunks."""
+def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int, build_s: float) -> Row:
+    """Compile the chunk, one warm-up chunk, then ``chunks`` timed chunks (``build_s``:
+    the seconds ``make_train`` took to build ``trainer``)."""
     state = fresh_state(trainer, key)
     t0 = time.perf_counter()
     chunk = trainer.compile_chunk(state)
@@ -274,7 +277,8 @@ def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int) -> Row:
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     return {
         "trainer_steps_per_s": chunks * trainer.config.steps_per_chunk / wall,
-        "trainer_compile_s": compile_s,
+        "trainer_compile_s": build_s + compile_s,
+        "trainer_build_s": build_s,
         "cpu_over_wall": cpu / wall,
         "peak_rss_mb_after_trainer": peak_rss_mb(),
     }
@@ -458,7 +462,9 @@ def measure(
     if note:
         print(f"[{env} {num_envs}] {note}", flush=True)
     task = envs.make(cfg.env, **cfg.env_kwargs)
+    t0 = time.perf_counter()
     trainer = make_train(cfg, task)
+    build_s = time.perf_counter() - t0
     n_dev = len(trainer.devices)
     key = jax.random.PRNGKey(cfg.seed)
     calls = iterations * cfg.iterations_per_chunk  # the env steps of the trainer's timed part
@@ -475,7 +481,7 @@ def measure(
     phases: list[tuple[str, Callable[[], Row]]] = [
         ("raw", lambda: measure_raw(trainer, task, key, calls)),
         ("rollout", lambda: measure_rollout(trainer, task, key, calls)),
-        ("trainer", lambda: measure_trainer(trainer, key, iterations)),
+        ("trainer", lambda: measure_trainer(trainer, key, iterations, build_s)),
     ]
     stall = brax_stalls(task, num_envs // n_dev) if brax else None
     if brax and not stall:
