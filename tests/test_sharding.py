@@ -15,6 +15,7 @@ import pytest
 from jax.sharding import Mesh, PartitionSpec
 from test_trainer import SMALL as CFG  # the same small PointMass config
 
+import envs
 import ppo_jax
 from ppo_jax import TrainConfig, losses
 from ppo_jax.algos.ppo import AXIS, make_train
@@ -85,3 +86,18 @@ def test_learns_pointmass_on_two_devices():
     result = ppo_jax.train(ppo_jax.preset("pointmass", output_dir=None, progress=False, num_devices=2))
     first, last = result.evals["return"][0], result.evals["return"][-1]
     assert first < 40 and last >= 75, (first, last)
+
+
+def test_compiling_the_sharded_chunk_reuses_the_trace_of_make_train():
+    """``make_train`` traces the chunk (for its metric names) with the input shardings
+    ``compile_chunk`` gives it, so compiling it does not trace the task again."""
+    task = envs.make("pointmass")
+    traces = []
+    step = task.step
+    task.step = lambda state, action: (traces.append(1), step(state, action))[1]
+    trainer = make_train(TrainConfig(**CFG, num_devices=2), task)
+    state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    traced = len(traces)
+    assert traced > 0, "make_train traced the chunk"
+    trainer.compile_chunk(state)
+    assert len(traces) == traced
