@@ -32,7 +32,9 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   ``cfg.steps_per_chunk`` env steps each. ``trainer_compile_s`` is the time of
   ``make_train`` (``trainer_build_s``: it traces the chunk once, for its metric
   names, and the compile reuses that trace) plus the lower+compile time of the
-  jitted chunk, so that tracing counts, as it does in Brax's number.
+  jitted chunk, so that tracing counts, as it does in Brax's number;
+  ``trainer_trace_s``, ``trainer_lower_s`` and ``trainer_xla_compile_s`` split the
+  second part into its stages.
 - ``cpu_over_wall``: process CPU time / wall time over the timed trainer calls
   (about 1 means one busy core, 2 means two).
 - ``brax_steps_per_s``: ``brax.training.agents.ppo.train.train`` on the same task
@@ -266,8 +268,13 @@ def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int, build_s: floa
     the seconds ``make_train`` took to build ``trainer``)."""
     state = fresh_state(trainer, key)
     t0 = time.perf_counter()
-    chunk = trainer.compile_chunk(state)
+    traced = trainer.trace_chunk(state)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    chunk = lowered.compile()
     compile_s = time.perf_counter() - t0
+    stages = {"trainer_trace_s": t1 - t0, "trainer_lower_s": t2 - t1, "trainer_xla_compile_s": time.perf_counter() - t2}
     state, metrics = chunk(state)
     jax.block_until_ready((state, metrics))
     cpu0, t0 = time.process_time(), time.perf_counter()
@@ -279,6 +286,7 @@ def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int, build_s: floa
         "trainer_steps_per_s": chunks * trainer.config.steps_per_chunk / wall,
         "trainer_compile_s": build_s + compile_s,
         "trainer_build_s": build_s,
+        **stages,
         "cpu_over_wall": cpu / wall,
         "peak_rss_mb_after_trainer": peak_rss_mb(),
     }

@@ -133,18 +133,23 @@ class Trainer:
         return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
 
     def compile_chunk(self, state: TrainState) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
-        """``chunk`` compiled ahead of time for states laid out like ``state`` (donated).
+        """``chunk`` compiled ahead of time for states laid out like ``state`` (donated)."""
+        return self.trace_chunk(state).lower().compile()
+
+    def trace_chunk(self, state: TrainState) -> jax.stages.Traced:
+        """The jitted ``chunk`` traced for states laid out like ``state`` (donated): the
+        first of :meth:`compile_chunk`'s stages (``.lower().compile()`` finishes it).
 
         The output state keeps :meth:`shardings`: XLA would otherwise give the
         zero-size leaves of MJX data (e.g. ``mocap_pos`` ``[B, 0, 3]``) back
         replicated, and the next call would be refused.
         """
         if len(self.devices) == 1:
-            return jax.jit(self.chunk, donate_argnums=0).lower(state).compile()
+            return jax.jit(self.chunk, donate_argnums=0).trace(state)
         shardings = self.shardings(state)
         replicated = NamedSharding(self.mesh, PartitionSpec())
         fn = jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
-        return fn.lower(state).compile()
+        return fn.trace(state)
 
     def place(self, state: TrainState) -> TrainState:
         """``state`` on :attr:`devices`, laid out as :meth:`shardings` says (call it on a
