@@ -71,8 +71,8 @@ class MjxEnv(Env):
     #: reset state is the same either way (``tests/test_mjx.py`` checks it), while the
     #: reset state's derived fields (``xpos``, ``cinert``, ...) stay as ``mjx.make_data``
     #: leaves them (zeros). Skipping it takes a second copy of MJX's forward pass out of
-    #: every program that resets, i.e. out of the training chunk: about 5 s of compiling
-    #: on HalfCheetah (docs/BENCHMARKS.md).
+    #: every program that resets, i.e. out of the training chunk: 6.8 s of compiling
+    #: on HalfCheetah (one device, 128 envs; docs/BENCHMARKS.md).
     reset_forward: bool = True
 
     def __init__(

@@ -56,9 +56,8 @@ def test_reset_without_forward_steps_as_with_it(name, compiled_task):
 
     action = jax.random.uniform(jax.random.PRNGKey(4), (n, env.action_size), minval=-1.0, maxval=1.0)
     s1, ref1 = task.step(s0, action), task.step(ref0, action)  # the same compiled step
-    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(s1)[0]]
-    for name_, a, b in zip(names, jax.tree.leaves(s1), jax.tree.leaves(ref1), strict=True):
-        np.testing.assert_array_equal(a, b, err_msg=name_)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(s1)[0], jax.tree.leaves(ref1), strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
 
 def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():

@@ -129,8 +129,7 @@ class Trainer:
     def shardings(self, state: TrainState) -> Any:
         """The placement of every leaf of ``state`` the chunk works on: the env
         states split along the env axis over :attr:`devices`, the rest replicated."""
-        mesh = self.mesh
-        return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
+        return state_shardings(state, self.mesh)
 
     def compile_chunk(self, state: TrainState) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
         """``chunk`` compiled ahead of time for states laid out like ``state`` (donated)."""
@@ -173,6 +172,11 @@ def state_specs(state: TrainState) -> TrainState:
     split, whole = PartitionSpec(AXIS), PartitionSpec()
     specs = jax.tree.map(lambda _: whole, state)
     return specs.replace(env_state=jax.tree.map(lambda _: split, state.env_state))
+
+
+def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
+    """``NamedSharding`` of every leaf on ``mesh``, as :func:`state_specs` lays it out."""
+    return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
 
 
 def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
@@ -341,23 +345,22 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
 
     state_shape = jax.eval_shape(init, jax.random.PRNGKey(0))
     if axis:
-        specs = state_specs(state_shape)
+        specs, mesh = state_specs(state_shape), device_mesh(devices)
         # check_vma=False: MJX's solver has lax.cond branches whose outputs differ in
         # their varying-axis types; every output here is made device-invariant by pmean.
         chunk = jax.shard_map(
             local_chunk,
-            mesh=device_mesh(devices),
+            mesh=mesh,
             in_specs=(specs,),
             out_specs=(specs, PartitionSpec()),
             check_vma=False,
         )
         # Shapes laid out as the compiled chunk's inputs are (Trainer.shardings), so that
         # this trace is the one jit reuses when the chunk is compiled, not a second one.
-        mesh = device_mesh(devices)
         state_shape = jax.tree.map(
-            lambda x, spec: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=NamedSharding(mesh, spec)),
+            lambda x, sharding: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
             state_shape,
-            specs,
+            state_shardings(state_shape, mesh),
         )
     else:
         chunk = local_chunk
