@@ -1,7 +1,8 @@
 """Tasks for ppo_jax: a functional env contract, wrappers and a registry.
 
 >>> import envs
->>> env = envs.make("hopper", ctrl_cost_weight=1e-3)
+>>> env = envs.make("hopper", ctrl_cost_weight=1e-3)                # MJX physics (any device)
+>>> env = envs.make("hopper", backend="native")                      # MuJoCo's C engine (CPU)
 >>> envs.names()
 ('halfcheetah', 'hopper', 'humanoid', 'humanoidstandup', 'pointmass', 'reacher')
 """
@@ -37,8 +38,11 @@ GYMNASIUM_IDS: dict[str, str] = {
     "humanoid": "Humanoid-v5",
 }
 
-#: Task options that configure MJX only (Gymnasium's constructors do not take them).
-MJX_ONLY_OPTIONS = ("solver", "iterations", "ls_iterations")
+#: The physics backends of the MuJoCo tasks (see ``envs.mujoco``).
+BACKENDS = ("mjx", "native")
+
+#: Task options that configure the physics backend (Gymnasium's constructors do not take them).
+PHYSICS_OPTIONS = ("backend", "solver", "iterations", "ls_iterations", "threads")
 
 
 def gymnasium_id(name: str) -> str:
@@ -77,32 +81,58 @@ def get_class(name: str) -> Callable[..., Env]:
     return getattr(importlib.import_module(module), cls)
 
 
+def options(name: str) -> tuple[str, ...]:
+    """The constructor options of task ``name`` (a MuJoCo task's physics options included)."""
+    cls = get_class(name)
+    params = inspect.signature(cls.__init__).parameters.values()
+    own = tuple(p.name for p in params if p.name != "self" and p.kind is not inspect.Parameter.VAR_KEYWORD)
+    return own + tuple(getattr(cls, "physics_options", ()))
+
+
 def check_options(name: str, overrides: Mapping[str, Any]) -> None:
     """Raises ``ValueError`` listing the valid options if ``overrides`` names an unknown one."""
-    params = inspect.signature(get_class(name).__init__).parameters
-    unknown = sorted(set(overrides) - set(params))
+    valid = options(name)
+    unknown = sorted(set(overrides) - set(valid))
     if unknown:
-        valid = ", ".join(p for p in params if p != "self")
-        raise ValueError(f"task {name!r} has no option {', '.join(unknown)}; its options are: {valid}")
+        raise ValueError(f"task {name!r} has no option {', '.join(unknown)}; its options are: {', '.join(valid)}")
+    if "backend" in overrides:
+        raise ValueError(f"choose task {name!r}'s physics with backend=..., not as a task option")
 
 
-def make(name: str, **overrides: Any) -> Env:
-    """Builds the task ``name`` with constructor ``overrides``.
+def is_mujoco(name: str) -> bool:
+    """Whether task ``name`` is simulated by MuJoCo (and so has a physics backend)."""
+    return "backend" in getattr(get_class(name), "physics_options", ())
 
-    Raises ``ValueError`` naming the task's valid options for an unknown
-    override, and listing the tasks for an unknown name.
+
+def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
+    """Builds the task ``name`` on physics ``backend`` with constructor ``overrides``.
+
+    ``backend`` is ``"mjx"`` (MuJoCo's JAX port: any device, GPUs included) or
+    ``"native"`` (MuJoCo's C engine through ``mujoco.batch``: the fast one on a
+    CPU, and Gymnasium's physics exactly); pure-JAX tasks (``pointmass``) are the
+    same on both. Raises ``ValueError`` for an unknown backend, naming the task's
+    valid options for an unknown override, and listing the tasks for an unknown name.
     """
+    if backend not in BACKENDS:
+        raise ValueError(
+            f"unknown physics backend {backend!r}; use 'mjx' (MuJoCo's JAX port: any device, GPUs included) "
+            "or 'native' (MuJoCo's C engine: the fast one on a CPU)"
+        )
     check_options(name, overrides)
-    return get_class(name)(**overrides)
+    cls = get_class(name)
+    return cls(backend=backend, **overrides) if is_mujoco(name) else cls(**overrides)
 
 
 __all__ = [
     "Env",
     "State",
+    "BACKENDS",
     "check_options",
     "get_class",
+    "is_mujoco",
     "make",
     "names",
+    "options",
     "register",
     "wrap_for_eval",
     "wrap_for_training",

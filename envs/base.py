@@ -36,6 +36,10 @@ class State:
       metrics: the reward terms and diagnostics of the step, each ``float32[]``,
         keyed by the names Gymnasium uses in its ``info`` dict.
       key: the task's own PRNG key, for tasks with stochastic dynamics.
+      truncated: the episode must end without being terminal (bootstrap from
+        ``obs``), ``bool[]``, e.g. where the simulator had to be reset
+        (:class:`envs.native.NativePhysics`); ``None`` for tasks that never do
+        this. :class:`envs.wrappers.TimeLimit` adds its own time limit to it.
     """
 
     physics: Any
@@ -44,6 +48,7 @@ class State:
     terminated: jax.Array
     metrics: Mapping[str, jax.Array]
     key: jax.Array
+    truncated: jax.Array | None = None
 
 
 class Env(abc.ABC):

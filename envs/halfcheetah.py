@@ -1,28 +1,30 @@
-"""HalfCheetah: MJX version of Gymnasium's ``HalfCheetah-v5``.
+"""HalfCheetah: Gymnasium's ``HalfCheetah-v5``, on either physics backend.
 
 Same model file (``half_cheetah.xml``), frame skip 5, observation
 ``qpos[1:] ++ qvel`` (17 dims), reward ``forward_reward_weight * x_velocity -
 ctrl_cost_weight * |action|^2``, no termination, reset noise uniform on qpos
-and Gaussian on qvel. Known difference: the constraint solver is set
-explicitly, Newton with 4 / 8 (line-search) iterations by default against the file's
-100 / 50 (the same steps to 1.4e-4, 4x faster; README, Solver settings), and
-computed in float32.
+and Gaussian on qvel. The native backend runs the file's solver (Newton 100 / 50)
+and is Gymnasium's step exactly; MJX runs Newton with 4 / 8 (line-search)
+iterations by default (the same steps to 1.4e-4, 4x faster; README, Solver
+settings), in float32.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from envs.base import State
-from envs.mujoco import MjxEnv, mjx
+from envs.mujoco import MujocoEnv
 
 
-class HalfCheetah(MjxEnv):
+class HalfCheetah(MujocoEnv):
     """Run forward as fast as possible on a planar cheetah."""
 
     episode_length: int = 1000
-    #: The reset observation and metrics read only qpos and qvel (see ``MjxEnv``).
+    #: The reset observation and metrics read only qpos and qvel (see ``MujocoEnv``).
     reset_forward: bool = False
 
     def __init__(
@@ -33,12 +35,9 @@ class HalfCheetah(MjxEnv):
         ctrl_cost_weight: float = 0.1,
         reset_noise_scale: float = 0.1,
         exclude_current_positions_from_observation: bool = True,
-        *,
-        solver: str = "newton",
-        iterations: int = 4,
-        ls_iterations: int = 8,
+        **physics: Any,
     ) -> None:
-        super().__init__(xml_file, frame_skip, solver=solver, iterations=iterations, ls_iterations=ls_iterations)
+        super().__init__(xml_file, frame_skip, **physics)
         self._forward_reward_weight = forward_reward_weight
         self._ctrl_cost_weight = ctrl_cost_weight
         self._reset_noise_scale = reset_noise_scale
@@ -48,35 +47,27 @@ class HalfCheetah(MjxEnv):
         key_qpos, key_qvel = jax.random.split(key)
         scale = self._reset_noise_scale
         nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel + scale * jax.random.normal(key_qvel, (nv,), jnp.float32)
+        qpos = self.init_qpos.astype(np.float32) + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
+        qvel = self.init_qvel.astype(np.float32) + scale * jax.random.normal(key_qvel, (nv,), jnp.float32)
         return qpos, qvel
 
-    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
-        zero = jnp.zeros((), jnp.float32)
-        return {"x_position": data.qpos[0], "x_velocity": zero, "reward_forward": zero, "reward_ctrl": zero}
+    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+        zero = xp.zeros_like(d.qpos[..., 0])
+        return {"x_position": d.qpos[..., 0], "x_velocity": zero, "reward_forward": zero, "reward_ctrl": zero}
 
-    def step(self, state: State, action: jax.Array) -> State:
-        data0 = state.physics
-        data = self._step_physics(data0, action)
-        x_velocity = (data.qpos[0] - data0.qpos[0]) / self.dt
+    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+        x_velocity = (after.qpos[..., 0] - before.qpos[..., 0]) / self.dt
         forward_reward = self._forward_reward_weight * x_velocity
-        ctrl_cost = self._ctrl_cost_weight * jnp.sum(jnp.square(action))
+        ctrl_cost = self._ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
         reward = forward_reward - ctrl_cost
         metrics = {
-            "x_position": data.qpos[0],
+            "x_position": after.qpos[..., 0],
             "x_velocity": x_velocity,
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
         }
-        return state.replace(
-            physics=data,
-            obs=self._get_obs(data),
-            reward=reward.astype(jnp.float32),
-            terminated=jnp.zeros((), bool),
-            metrics=metrics,
-        )
+        return reward, self._no_termination(after, xp), metrics
 
-    def _get_obs(self, data: mjx.Data) -> jax.Array:
-        qpos = data.qpos[1:] if self._exclude_current_positions_from_observation else data.qpos
-        return jnp.concatenate([qpos, data.qvel]).astype(jnp.float32)
+    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+        qpos = d.qpos[..., 1:] if self._exclude_current_positions_from_observation else d.qpos
+        return xp.concatenate([qpos, d.qvel], axis=-1)

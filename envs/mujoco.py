@@ -1,25 +1,42 @@
-"""Base class of the MuJoCo tasks, simulated with MJX.
+"""Base class of the MuJoCo tasks, and their MJX backend.
+
+A task is defined once, against a small physics interface, and runs on either
+of two backends (``backend=`` of every MuJoCo task, ``envs.make(name, backend=...)``):
+
+- ``"mjx"`` (:class:`MjxPhysics`, here): MuJoCo's JAX port, float32, traced into
+  the program like any JAX code; runs wherever JAX does, GPUs included.
+- ``"native"`` (:class:`envs.native.NativePhysics`): MuJoCo's C engine
+  (``mujoco.batch``, float64) stepped from inside the program through a host
+  callback: several times faster on a CPU, and Gymnasium's physics exactly.
+
+The definition is four functions of a subclass, each written once with the
+array namespace ``xp`` it is given (``jax.numpy`` on MJX, under ``jax.vmap``,
+one environment at a time; ``numpy`` on the native backend, float64, the whole
+batch at once: so they index with ``[..., i]`` and reduce over ``axis=-1``):
+
+- ``_reset_qpos_qvel(key)``: Gymnasium's reset noise, drawn with ``jax.random``
+  on both backends;
+- ``_get_obs(d, xp)``: the observation of the physics data ``d``;
+- ``_reset_metrics(d, xp)``: the metrics (Gymnasium's ``info`` entries) at reset;
+- ``_transition(before, after, action, xp)``: ``(reward, terminated, metrics)``
+  of a step from ``before`` to ``after``, with Gymnasium's expressions in
+  Gymnasium's order, so that on the native backend they round as Gymnasium's do.
+
+``d``, ``before`` and ``after`` have the fields of an ``MjData`` (``qpos``,
+``qvel``, ``ctrl``, and the derived fields the task lists in :attr:`MujocoEnv.fields`;
+``before`` only those in :attr:`MujocoEnv.fields_before`). Like ``mj_step``, a
+step integrates *after* computing the derived quantities (``xpos``, ``cinert``,
+``cvel``, ``qfrc_actuator``, ...), so after a step those describe the start of the
+last substep (with RK4, its fourth stage), on both engines, as in Gymnasium.
+Gymnasium calls ``mj_rnePostConstraint`` after every step; tasks that read
+``cfrc_ext`` get it computed the same way.
 
 The models are Gymnasium's own MJCF files, read from the installed
-``gymnasium`` package, so nothing is copied. The constraint solver is always
-set explicitly: Gymnasium's humanoid files ask for PGS, which MJX does not
-implement.
-
-Like MuJoCo's ``mj_step``, ``mjx.step`` integrates *after* computing the
-derived quantities (``xpos``, ``cinert``, ``cvel``, ``qfrc_actuator``, ...),
-so after a step those are not recomputed at the final state: with the Euler
-integrator (HalfCheetah) they are the last substep's start state's, with RK4
-(Hopper, Reacher, the humanoids) those of the last substep's fourth RK stage,
-close to the final state. Both engines do the same, so they match Gymnasium's
-(``tests/test_fidelity.py`` compares them). ``cfrc_ext`` is not filled by
-``mjx.step`` (nor by ``mj_step``); Gymnasium calls ``mj_rnePostConstraint``
-after every step, so tasks that observe it call
-:meth:`MjxEnv._rne_postconstraint`.
-
-A task subclass implements ``_reset_qpos_qvel`` (its reset noise),
-``_reset_metrics``, ``_get_obs`` and ``step``; :meth:`MjxEnv.reset` and
-:meth:`MjxEnv.reset_to` (the state at a given ``qpos``/``qvel``, e.g. a native
-MuJoCo state) are built from them.
+``gymnasium`` package, so nothing is copied. The native backend keeps each file's
+own solver settings (Newton 100 / 50; PGS 50 for the humanoids) unless told
+otherwise; MJX cannot run PGS and is slow at the file's settings, so each task
+declares its MJX settings (:attr:`MujocoEnv.mjx_solver`, chosen by measurement:
+README, Solver settings).
 """
 
 from __future__ import annotations
@@ -27,6 +44,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+from typing import Any
 
 import gymnasium
 import jax
@@ -44,7 +62,9 @@ from envs.base import Env, State
 SOLVERS: dict[str, mujoco.mjtSolver] = {
     "newton": mujoco.mjtSolver.mjSOL_NEWTON,
     "cg": mujoco.mjtSolver.mjSOL_CG,
+    "pgs": mujoco.mjtSolver.mjSOL_PGS,
 }
+SOLVER_NAMES = {int(v): k for k, v in SOLVERS.items()}
 
 
 def asset_path(xml_file: str) -> str:
@@ -54,18 +74,32 @@ def asset_path(xml_file: str) -> str:
     return os.path.join(os.path.dirname(gymnasium.__file__), "envs/mujoco/assets", xml_file)
 
 
-class MjxEnv(Env):
-    """A task simulated by MJX from one of Gymnasium's MJCF files.
+class MujocoEnv(Env):
+    """A task simulated from one of Gymnasium's MJCF files, on either backend.
 
     Args:
       xml_file: file name in Gymnasium's ``envs/mujoco/assets`` (or an absolute path).
       frame_skip: physics steps per environment step.
-      solver: constraint solver, ``"newton"`` or ``"cg"``.
-      iterations: maximum solver iterations.
-      ls_iterations: maximum line-search iterations.
+      backend: ``"mjx"`` or ``"native"`` (see the module docstring).
+      solver: constraint solver, ``"newton"``, ``"cg"`` or ``"pgs"`` (native only);
+        ``None``: :attr:`mjx_solver` on MJX, the file's own on native.
+      iterations: maximum solver iterations (``None``: as for ``solver``).
+      ls_iterations: maximum line-search iterations (``None``: as for ``solver``).
+      threads: native only: threads of the ``mujoco.batch`` that steps the
+        environments (``None``: every core this process may use).
     """
 
-    #: Whether a reset computes the derived quantities (``mjx.forward``). A task whose
+    #: The keyword options every MuJoCo task takes besides its own (see ``envs.check_options``).
+    physics_options: tuple[str, ...] = ("backend", "solver", "iterations", "ls_iterations", "threads")
+    #: MJX's (solver, iterations, line-search iterations) for this task.
+    mjx_solver: tuple[str, int, int] = ("newton", 4, 8)
+    #: Derived ``MjData`` fields that ``_get_obs`` and ``_transition`` read after a step
+    #: (``qpos``, ``qvel`` and ``ctrl`` are always there).
+    fields: tuple[str, ...] = ()
+    #: Derived fields that ``_transition`` reads from the state *before* a step; the native
+    #: backend carries them in its state from one step to the next.
+    fields_before: tuple[str, ...] = ()
+    #: MJX only: whether a reset computes the derived quantities (``mjx.forward``). A task whose
     #: reset observation and metrics read only ``qpos`` and ``qvel`` sets it ``False``:
     #: ``mjx.step`` begins with a forward pass of its own, so the first step from the
     #: reset state is the same either way (``tests/test_mjx.py`` checks it), while the
@@ -80,38 +114,69 @@ class MjxEnv(Env):
         xml_file: str,
         frame_skip: int,
         *,
-        solver: str,
-        iterations: int,
-        ls_iterations: int,
+        backend: str = "mjx",
+        solver: str | None = None,
+        iterations: int | None = None,
+        ls_iterations: int | None = None,
+        threads: int | None = None,
     ) -> None:
-        if solver not in SOLVERS:
-            raise ValueError(
-                f"unknown solver {solver!r}: MJX supports {sorted(SOLVERS)} (PGS is not implemented in MJX)"
-            )
+        if backend not in ("mjx", "native"):
+            raise ValueError(f"unknown physics backend {backend!r}; use 'mjx' or 'native'")
         path = asset_path(xml_file)
         if not os.path.exists(path):
             raise FileNotFoundError(f"MJCF file {path} does not exist")
         mj_model = mujoco.MjModel.from_xml_path(path)
-        mj_model.opt.solver = SOLVERS[solver]
-        mj_model.opt.iterations = int(iterations)
-        mj_model.opt.ls_iterations = int(ls_iterations)
+        opt = mj_model.opt
+        if backend == "mjx":
+            default_solver, default_iterations, default_ls = self.mjx_solver
+        else:
+            default_solver, default_iterations, default_ls = (
+                SOLVER_NAMES[int(opt.solver)],
+                opt.iterations,
+                opt.ls_iterations,
+            )
+        solver = default_solver if solver is None else solver
+        if solver not in SOLVERS or (backend == "mjx" and solver == "pgs"):
+            allowed = ["newton", "cg"] if backend == "mjx" else sorted(SOLVERS)
+            hint = " (MJX does not implement PGS; the native backend does)" if solver == "pgs" else ""
+            raise ValueError(f"unknown solver {solver!r} for backend {backend!r}: use one of {allowed}{hint}")
+        if threads is not None and (backend != "native" or int(threads) < 1):
+            raise ValueError(f"threads={threads!r} is an option of the native backend, a positive count of threads")
+        opt.solver = SOLVERS[solver]
+        opt.iterations = int(default_iterations if iterations is None else iterations)
+        opt.ls_iterations = int(default_ls if ls_iterations is None else ls_iterations)
 
+        self.xml_path = path
+        self.backend = backend
         self.solver = solver
-        self.iterations = int(iterations)
-        self.ls_iterations = int(ls_iterations)
+        self.iterations = int(opt.iterations)
+        self.ls_iterations = int(opt.ls_iterations)
         self.mj_model: mujoco.MjModel = mj_model
-        self.mjx_model: mjx.Model = mjx.put_model(mj_model)
         self.frame_skip = int(frame_skip)
         self.dt = float(mj_model.opt.timestep) * self.frame_skip
-        self.init_qpos: np.ndarray = mj_model.qpos0.astype(np.float32)
-        self.init_qvel: np.ndarray = np.zeros(mj_model.nv, np.float32)
+        self.init_qpos: np.ndarray = mj_model.qpos0.copy()  # float64, as Gymnasium's
+        self.init_qvel: np.ndarray = np.zeros(mj_model.nv)
+        if backend == "mjx":
+            self.physics: Any = MjxPhysics(self)
+        else:
+            from envs.native import NativePhysics
+
+            self.physics = NativePhysics(self, threads)
 
     @property
-    def max_vmap(self) -> int:
+    def mjx_model(self) -> mjx.Model:
+        """The MJX model (MJX backend only)."""
+        if self.backend != "mjx":
+            raise AttributeError(f"a task on the {self.backend!r} backend has no MJX model")
+        return self.physics.model
+
+    @property
+    def max_vmap(self) -> int | None:
         """Most environments to step in one ``jax.vmap`` (``envs.Batch`` groups larger
         batches with ``lax.map``; XLA:CPU gains nothing from wider vmaps anyway).
+        ``None`` on the native backend, which steps any batch in one host call.
 
-        From about ``4e5 / nv**3`` environments per call, jaxlib's batched LAPACK
+        MJX: from about ``4e5 / nv**3`` environments per call, jaxlib's batched LAPACK
         Cholesky (MJX's Newton solver factors an ``nv x nv`` matrix per environment)
         splits the batch over XLA's CPU thread pool and waits for it; when every pool
         thread is running a device's program and waits the same way (one PJRT thread
@@ -119,6 +184,8 @@ class MjxEnv(Env):
         HalfCheetah (nv 9) ran with 512 per call and hung with 1024; Humanoid (nv 23)
         ran with 32 and hung with 256.
         """
+        if self.backend != "mjx":
+            return None
         nv = int(self.mj_model.nv)
         return max(1, min(1024, 400_000 // nv**3))
 
@@ -137,7 +204,52 @@ class MjxEnv(Env):
     def reset(self, key: jax.Array) -> State:
         key, key_physics = jax.random.split(key)
         qpos, qvel = self._reset_qpos_qvel(key_physics)
-        return self.reset_to(qpos, qvel, key=key)
+        return self.physics.reset(qpos, qvel, key)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self.physics.step(state, action)
+
+    # ---- the task's definition (see the module docstring)
+
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The task's random initial ``(qpos, qvel)`` (Gymnasium's reset noise), float32."""
+        raise NotImplementedError
+
+    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+        """The observation at ``d``."""
+        raise NotImplementedError
+
+    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+        """The metrics of the reset state (the same names ``_transition`` reports)."""
+        raise NotImplementedError
+
+    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+        """``(reward, terminated, metrics)`` of the step from ``before`` to ``after`` under ``action``."""
+        raise NotImplementedError
+
+    # ---- helpers for the definitions
+
+    def _uniform_noise(self, key: jax.Array, scale: float) -> tuple[jax.Array, jax.Array]:
+        """``init_qpos`` and ``init_qvel`` plus independent uniform noise on ``[-scale, scale]``."""
+        key_qpos, key_qvel = jax.random.split(key)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = self.init_qpos.astype(np.float32) + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
+        qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
+        return qpos, qvel
+
+    def _body_id(self, name: str) -> int:
+        """Index of the body called ``name``."""
+        body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if body_id < 0:
+            raise ValueError(f"no body named {name!r}")
+        return int(body_id)
+
+    @staticmethod
+    def _no_termination(d: Any, xp: Any) -> Any:
+        """``terminated`` of a task that never terminates, shaped like ``d``'s batch."""
+        return xp.zeros(d.qpos.shape[:-1], bool)
+
+    # ---- MJX only (tests and scripts compare MJX with native MuJoCo from given states)
 
     def reset_to(
         self,
@@ -146,7 +258,7 @@ class MjxEnv(Env):
         qacc_warmstart: jax.Array | None = None,
         key: jax.Array | None = None,
     ) -> State:
-        """The state a reset to ``(qpos, qvel)`` gives: physics (with derived quantities
+        """MJX: the state a reset to ``(qpos, qvel)`` gives: physics (with derived quantities
         where :attr:`reset_forward`), the reset observation and metrics, zero reward, not
         terminated.
 
@@ -158,61 +270,61 @@ class MjxEnv(Env):
             continue from a mid-episode MuJoCo state exactly.
           key: the state's PRNG key for later resets (``PRNGKey(0)`` when ``None``).
         """
-        data = self._init_physics(qpos, qvel)
+        if self.backend != "mjx":
+            raise ValueError("reset_to is for the MJX backend; the native backend starts from envs.native states")
+        key = jax.random.PRNGKey(0) if key is None else key
+        return self.physics.reset(qpos, qvel, key, qacc_warmstart)
+
+
+class MjxPhysics:
+    """The MJX backend of a :class:`MujocoEnv`: ``State.physics`` is an ``mjx.Data``."""
+
+    def __init__(self, task: MujocoEnv):
+        self.task = task
+        self.model: mjx.Model = mjx.put_model(task.mj_model)
+        self._rne = "cfrc_ext" in task.fields
+
+    def reset(self, qpos: jax.Array, qvel: jax.Array, key: jax.Array, qacc_warmstart: jax.Array | None = None) -> State:
+        task = self.task
+        data = self._init_data(qpos, qvel)
         if qacc_warmstart is not None:
             data = data.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, jnp.float32))
-        key = jax.random.PRNGKey(0) if key is None else key
         zero = jnp.zeros((), jnp.float32)
-        return State(data, self._get_obs(data), zero, jnp.zeros((), bool), self._reset_metrics(data), key)
+        metrics = _float32(task._reset_metrics(data, jnp))
+        return State(data, task._get_obs(data, jnp).astype(jnp.float32), zero, jnp.zeros((), bool), metrics, key)
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """The task's random initial ``(qpos, qvel)`` (Gymnasium's reset noise)."""
-        raise NotImplementedError
+    def step(self, state: State, action: jax.Array) -> State:
+        task = self.task
+        data0 = state.physics
+        data = data0.replace(ctrl=jnp.asarray(action, jnp.float32))
+        data = jax.lax.fori_loop(0, task.frame_skip, lambda _, d: mjx.step(self.model, d), data)
+        if self._rne:  # Gymnasium calls mj_rnePostConstraint after every step
+            data = mjx.rne_postconstraint(self.model, data)
+        reward, terminated, metrics = task._transition(data0, data, action, jnp)
+        return state.replace(
+            physics=data,
+            obs=task._get_obs(data, jnp).astype(jnp.float32),
+            reward=jnp.asarray(reward, jnp.float32),
+            terminated=jnp.asarray(terminated, bool),
+            metrics=_float32(metrics),
+        )
 
-    def _reset_metrics(self, data: mjx.Data) -> dict[str, jax.Array]:
-        """The metrics of the reset state (the same names ``step`` reports)."""
-        raise NotImplementedError
-
-    def _get_obs(self, data: mjx.Data) -> jax.Array:
-        """The observation at ``data``."""
-        raise NotImplementedError
-
-    def _uniform_noise(self, key: jax.Array, scale: float) -> tuple[jax.Array, jax.Array]:
-        """``init_qpos`` and ``init_qvel`` plus independent uniform noise on ``[-scale, scale]``."""
-        key_qpos, key_qvel = jax.random.split(key)
-        nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.init_qpos + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
-        return qpos, qvel
-
-    def _body_id(self, name: str) -> int:
-        """Index of the body called ``name``."""
-        body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
-        if body_id < 0:
-            raise ValueError(f"no body named {name!r}")
-        return int(body_id)
-
-    def _init_physics(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+    def _init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
         """Fresh data at ``(qpos, qvel)``, with derived quantities (``mj_forward``) where
-        :attr:`reset_forward` asks for them.
+        :attr:`MujocoEnv.reset_forward` asks for them.
 
         MJX's kinematics writes normalized quaternions back into ``qpos``;
         ``mj_forward`` does not, so the given ``qpos`` is put back afterwards
         (Gymnasium's reset observation shows the noisy, unnormalized one).
         """
         qpos = jnp.asarray(qpos, jnp.float32)
-        data = mjx.make_data(self.mjx_model)
+        data = mjx.make_data(self.model)
         data = data.replace(qpos=qpos, qvel=jnp.asarray(qvel, jnp.float32))
-        if not self.reset_forward:
+        if not self.task.reset_forward:
             return data
-        data = mjx.forward(self.mjx_model, data)
+        data = mjx.forward(self.model, data)
         return data.replace(qpos=qpos)
 
-    def _step_physics(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
-        """Sets ``ctrl = action`` and runs ``frame_skip`` physics steps."""
-        data = data.replace(ctrl=jnp.asarray(action, jnp.float32))
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.mjx_model, d), data)
 
-    def _rne_postconstraint(self, data: mjx.Data) -> mjx.Data:
-        """Fills ``cacc``, ``cfrc_int`` and ``cfrc_ext`` (``mj_rnePostConstraint``)."""
-        return mjx.rne_postconstraint(self.mjx_model, data)
+def _float32(metrics: dict[str, Any]) -> dict[str, jax.Array]:
+    return {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}

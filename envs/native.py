@@ -1,95 +1,337 @@
-"""The native Gymnasium (MuJoCo C) counterparts of the MJX tasks, as references.
+"""The native backend: MuJoCo's C engine, stepped from inside the compiled program.
 
-``make_native(name)`` is ``gymnasium.make`` of the task's ``v5`` id, optionally
-with the constraint solver of an MJX task, so that a comparison isolates MJX
-(float32, XLA) from MuJoCo (float64, C) running the same algorithm.
-``collect_transitions`` records native steps: the physics state before each,
-the action, and what ``env.step`` returned. An MJX task continues from such a
-state with ``task.reset_to(qpos, qvel, qacc_warmstart)``.
+``envs.make(name, backend="native")`` runs a task's physics on ``mujoco.batch.Batch``
+(many simulations of one model on a C++ thread pool, bit-identical to a loop of
+``mj_step`` at any thread count) through ``jax.pure_callback``: the rollout, GAE and
+the updates stay one XLA program, and each env step of the whole batch is one host
+call. Under ``jax.vmap`` (the trainer's env batch, and any vmap over seeds on top of
+it) the callback is called once with every environment (``vmap_method="broadcast_all"``).
+
+**State is data.** ``State.physics`` is a :class:`NativeState`: each environment's
+``mjSTATE_INTEGRATION`` row (time, qpos, qvel, warm start, controls, ...) as the bytes
+of its float64 numbers (``uint32`` pairs, since JAX runs without float64 here), plus
+the derived fields the task's reward reads from the state before a step
+(:attr:`envs.mujoco.MujocoEnv.fields_before`). The callback loads every row into a
+``Batch``, steps ``frame_skip`` substeps and saves the rows back, so it is a pure
+function of its inputs: the same state and action give the same numbers, whichever
+``Batch`` object or thread count runs them, and checkpoints hold the exact state.
+
+**Exactly Gymnasium.** The model is Gymnasium's file with its own solver settings;
+the task's observation, reward and termination are evaluated on the host in float64
+with Gymnasium's expressions (``envs.mujoco``), then rounded to float32. Tasks that
+observe ``cfrc_ext`` get ``mj_rnePostConstraint`` after the step, as Gymnasium calls
+it; that needs each simulation's whole ``MjData`` after the step, so their batch is
+``persistent`` (one ``MjData`` per simulation), with an arena of :data:`ARENA_BYTES`
+instead of the file's default 14 MiB (the arena's size changes no number; the largest
+use measured on the humanoids is 50 KB).
+
+**Failures are contained.** An environment whose simulation MuJoCo could not step
+(``mujoco.batch.SimulationError``), reset itself (MuJoCo resets data whose
+``qpos``/``qvel``/``qacc`` blow up, with a warning: seen as its clock jumping back,
+or as the bad input) or left non-finite is given back
+at its state before the step, with a zero observation and reward, ``truncated``
+(the episode ends there and the auto-reset starts a new one), and counted in the
+``physics_resets`` metric.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import contextlib
+import functools
+import math
+import os
+import threading
+import types
+from collections.abc import Iterator
 from typing import Any
 
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.batch
 import numpy as np
+from flax import struct
 
-from envs import gymnasium_id
-from envs.mujoco import SOLVERS, MjxEnv
+from envs.base import State
+
+#: Arena of each ``MjData`` of a persistent batch (see the module docstring).
+ARENA_BYTES = 512 * 1024
+#: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data.
+MAXVAL = 1e10
+
+_INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
 
-def make_native(name: str, like: MjxEnv | None = None, **options: Any) -> Any:
-    """``gymnasium.make`` of task ``name``'s Gymnasium id with ``options``.
+def default_threads() -> int:
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
-    With ``like``, the native model's solver, iterations and line-search
-    iterations are set to that MJX task's; without, the file's own are kept.
+
+@struct.dataclass
+class NativeState:
+    """One environment's native physics state, exactly (float64 numbers as ``uint32`` pairs).
+
+    Attributes:
+      integration: ``uint32[2 * nstate]``, the ``mjSTATE_INTEGRATION`` row.
+      before: ``uint32[2 * n]``, the task's :attr:`~envs.mujoco.MujocoEnv.fields_before`
+        at this state, flattened (empty for most tasks).
     """
-    import gymnasium
 
-    env = gymnasium.make(gymnasium_id(name), **options)
-    if like is not None:
-        opt = env.unwrapped.model.opt
-        opt.solver = SOLVERS[like.solver]
-        opt.iterations = like.iterations
-        opt.ls_iterations = like.ls_iterations
-    return env
+    integration: jax.Array
+    before: jax.Array
+
+    def numbers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Both parts as float64 numpy arrays (on the host), ``[..., nstate]`` and ``[..., n]``."""
+        return _f64(np.asarray(self.integration)), _f64(np.asarray(self.before))
 
 
-def physics_state(env: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What the next native step starts from: ``qpos`` (the Reacher's goal
-    included), ``qvel`` and the solver's warm start, ``qacc_warmstart``.
+def _f64(words: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(words).view(np.float64)
 
-    Raises ``ValueError`` for models with actuator activations, which this
-    state leaves out.
+
+def _words(numbers: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(numbers, np.float64).view(np.uint32)
+
+
+class NativePhysics:
+    """The native backend of a :class:`~envs.mujoco.MujocoEnv` (see the module docstring).
+
+    Args:
+      task: the task; its ``mj_model`` (solver settings included) is simulated.
+      threads: threads of each ``mujoco.batch.Batch`` (``None``: :func:`default_threads`).
     """
-    data, model = env.unwrapped.data, env.unwrapped.model
-    if model.na:
-        raise ValueError(f"the model has {model.na} actuator activations, which physics_state does not record")
-    return data.qpos.copy(), data.qvel.copy(), data.qacc_warmstart.copy()
 
+    def __init__(self, task: Any, threads: int | None = None):
+        self.task = task
+        self.threads = default_threads() if threads is None else int(threads)
+        self.rne = "cfrc_ext" in task.fields
+        model = task.mj_model
+        if self.rne:  # persistent batch: one MjData per simulation, with a smaller arena
+            spec = mujoco.MjSpec.from_file(task.xml_path)
+            spec.memory = ARENA_BYTES
+            model = spec.compile()
+            for name in ("solver", "iterations", "ls_iterations"):
+                setattr(model.opt, name, getattr(task.mj_model.opt, name))
+        self.model: mujoco.MjModel = model
+        self.nstate = mujoco.mj_stateSize(model, _INTEGRATION)
+        size = lambda spec: mujoco.mj_stateSize(model, spec)  # noqa: E731
+        self._qpos = slice(
+            size(mujoco.mjtState.mjSTATE_TIME), size(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS)
+        )
+        self._qvel = slice(self._qpos.stop, self._qpos.stop + model.nv)
+        data = mujoco.MjData(model)
+        self._shapes = {f: np.shape(getattr(data, f)) for f in (*task.fields, *task.fields_before)}
+        self.nbefore = sum(math.prod(self._shapes[f]) for f in task.fields_before)
+        self._derived = tuple(f for f in task.fields if f != "cfrc_ext")
+        self._pool: dict[int, list[mujoco.batch.Batch]] = {}
+        self._lock = threading.Lock()
+        self._data = threading.local()  # each thread's MjData for mj_rnePostConstraint
 
-@dataclasses.dataclass
-class Transitions:
-    """Native steps: the state before each, the action, and what ``env.step`` returned."""
+    # ---------------------------------------------------------------- in the program
 
-    qpos: np.ndarray  # [N, nq]
-    qvel: np.ndarray  # [N, nv]
-    qacc_warmstart: np.ndarray  # [N, nv]
-    action: np.ndarray  # float32[N, nu]
-    obs: np.ndarray  # [N, obs_size]
-    reward: np.ndarray  # [N]
-    terminated: np.ndarray  # bool[N]
-    info: dict[str, np.ndarray]  # the scalar info entries, each [N]
-    episode_step: np.ndarray  # [N] steps since the episode's reset
+    def reset(self, qpos: jax.Array, qvel: jax.Array, key: jax.Array) -> State:
+        out = jax.pure_callback(
+            self._host_reset,
+            self._reset_shapes,
+            jnp.asarray(qpos, jnp.float32),
+            jnp.asarray(qvel, jnp.float32),
+            vmap_method="broadcast_all",
+        )
+        integration, before, obs, metrics = out
+        zero, no = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
+        return State(NativeState(integration, before), obs, zero, no, metrics, key, truncated=no)
 
+    def step(self, state: State, action: jax.Array) -> State:
+        physics = state.physics
+        out = jax.pure_callback(
+            self._host_step,
+            self._step_shapes,
+            physics.integration,
+            physics.before,
+            jnp.asarray(action, jnp.float32),
+            vmap_method="broadcast_all",
+        )
+        integration, before, obs, reward, terminated, truncated, metrics = out
+        return state.replace(
+            physics=NativeState(integration, before),
+            obs=obs,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            metrics=metrics,
+        )
 
-def collect_transitions(env: Any, n: int, stride: int, seed: int) -> Transitions:
-    """Every ``stride``-th step of a seeded uniform-random-action rollout of the
-    native ``env``, reset whenever an episode ends, ``n`` of them."""
-    env.action_space.seed(seed)
-    env.reset(seed=seed)
-    rows: list[dict] = []
-    t = total = 0
-    while len(rows) < n:
-        action = env.action_space.sample()
-        before = physics_state(env) if total % stride == 0 else None
-        obs, reward, terminated, truncated, info = env.step(action)
-        if before is not None:
-            scalars = {k: float(v) for k, v in info.items() if np.ndim(v) == 0}
-            rows.append(dict(state=before, action=action, obs=obs, reward=reward, term=terminated, info=scalars, t=t))
-        t, total = t + 1, total + 1
-        if terminated or truncated:
-            env.reset()
-            t = 0
-    return Transitions(
-        qpos=np.stack([r["state"][0] for r in rows]),
-        qvel=np.stack([r["state"][1] for r in rows]),
-        qacc_warmstart=np.stack([r["state"][2] for r in rows]),
-        action=np.stack([r["action"] for r in rows]).astype(np.float32),
-        obs=np.stack([r["obs"] for r in rows]),
-        reward=np.array([r["reward"] for r in rows]),
-        terminated=np.array([r["term"] for r in rows]),
-        info={k: np.array([r["info"][k] for r in rows]) for k in rows[0]["info"]},
-        episode_step=np.array([r["t"] for r in rows]),
-    )
+    @functools.cached_property
+    def _probe(self) -> tuple[int, tuple[str, ...]]:
+        """The observation size and metric names, from one host reset at the model's ``qpos0``."""
+        m = self.model
+        _, _, obs, metrics = self._host_reset(m.qpos0[None].astype(np.float32), np.zeros((1, m.nv), np.float32))
+        return obs.shape[-1], tuple(sorted(metrics))
+
+    @property
+    def _reset_shapes(self) -> tuple[Any, ...]:
+        obs_size, names = self._probe
+        sds = jax.ShapeDtypeStruct
+        return (
+            sds((2 * self.nstate,), jnp.uint32),
+            sds((2 * self.nbefore,), jnp.uint32),
+            sds((obs_size,), jnp.float32),
+            {k: sds((), jnp.float32) for k in names},
+        )
+
+    @property
+    def _step_shapes(self) -> tuple[Any, ...]:
+        integration, before, obs, metrics = self._reset_shapes
+        sds = jax.ShapeDtypeStruct
+        flag = sds((), jnp.bool_)
+        return integration, before, obs, sds((), jnp.float32), flag, flag, metrics
+
+    # ---------------------------------------------------------------- on the host
+
+    @contextlib.contextmanager
+    def batch(self, nsim: int) -> Iterator[mujoco.batch.Batch]:
+        """A ``Batch`` of ``nsim`` simulations for the caller's use alone (made on first
+        need, kept for reuse; concurrent callers, e.g. several devices, get their own)."""
+        with self._lock:
+            free = self._pool.setdefault(nsim, [])
+            b = free.pop() if free else None
+        if b is None:
+            b = mujoco.batch.Batch(self.model, nsim=nsim, nthread=self.threads, persistent=self.rne)
+            for f in self._derived:  # bound before the first call, so that every call refreshes them
+                b.bind(f)
+        try:
+            yield b
+        finally:
+            with self._lock:
+                self._pool[nsim].append(b)
+
+    def _frame(self, rows: np.ndarray, derived: dict[str, np.ndarray]) -> types.SimpleNamespace:
+        """The task's view of ``rows`` (``[n, nstate]``) and the derived fields."""
+        return types.SimpleNamespace(
+            qpos=rows[:, self._qpos], qvel=rows[:, self._qvel], ctrl=rows[:, self._ctrl], **derived
+        )
+
+    def _pack_before(self, d: types.SimpleNamespace, n: int) -> np.ndarray:
+        parts = [np.reshape(getattr(d, f), (n, -1)) for f in self.task.fields_before]
+        return np.concatenate(parts, axis=1) if parts else np.zeros((n, 0))
+
+    def _unpack_before(self, numbers: np.ndarray) -> dict[str, np.ndarray]:
+        out, i = {}, 0
+        for f in self.task.fields_before:
+            size = math.prod(self._shapes[f])
+            out[f] = numbers[:, i : i + size].reshape((len(numbers),) + self._shapes[f])
+            i += size
+        return out
+
+    def _cfrc_ext(self, b: mujoco.batch.Batch) -> np.ndarray:
+        """``mj_rnePostConstraint``'s ``cfrc_ext`` of every simulation after its last call."""
+        data = getattr(self._data, "value", None)
+        if data is None:
+            data = self._data.value = mujoco.MjData(self.model)
+        out = np.empty((b.nsim,) + self._shapes["cfrc_ext"])
+        for i in range(b.nsim):
+            b.get_data(i, data)
+            mujoco.mj_rnePostConstraint(self.model, data)
+            out[i] = data.cfrc_ext
+        return out
+
+    def _host_reset(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[Any, ...]:
+        """Gymnasium's reset at ``(qpos, qvel)``: ``mj_resetData``, set them, ``mj_forward``."""
+        lead = qpos.shape[:-1]
+        n = math.prod(lead)
+        with self.batch(n) as b:
+            b.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
+            b.qpos[:] = qpos.reshape(n, -1)
+            b.qvel[:] = qvel.reshape(n, -1)
+            b.forward()
+            rows = b.state.copy()
+            derived = {f: b.bind(f).copy() for f in self._derived}
+        if self.rne:  # mj_resetData zeroes it and mj_forward does not compute it
+            derived["cfrc_ext"] = np.zeros((n,) + self._shapes["cfrc_ext"])
+        d = self._frame(rows, derived)
+        obs = self.task._get_obs(d, np)
+        metrics = self.task._reset_metrics(d, np)
+        metrics["physics_resets"] = np.zeros(n)
+        return (
+            _words(rows).reshape(lead + (-1,)),
+            _words(self._pack_before(d, n)).reshape(lead + (-1,)),
+            np.asarray(obs, np.float32).reshape(lead + (-1,)),
+            {k: np.broadcast_to(np.asarray(v, np.float32), (n,)).reshape(lead) for k, v in metrics.items()},
+        )
+
+    @functools.cached_property
+    def _ctrl(self) -> slice:
+        """Where ``ctrl`` sits in an integration row."""
+        S = mujoco.mjtState
+        start = mujoco.mj_stateSize(
+            self.model, S.mjSTATE_TIME | S.mjSTATE_QPOS | S.mjSTATE_QVEL | S.mjSTATE_ACT | S.mjSTATE_WARMSTART
+        )
+        return slice(start, start + self.model.nu)
+
+    def _host_step(self, integration: np.ndarray, before: np.ndarray, action: np.ndarray) -> tuple[Any, ...]:
+        """One env step of every environment: ``ctrl = action``, ``frame_skip`` substeps."""
+        lead = action.shape[:-1]
+        n = math.prod(lead)
+        rows = _f64(integration.reshape(n, -1))
+        before_numbers = _f64(before.reshape(n, -1))
+        action = action.reshape(n, -1)
+        failed = np.zeros(n, bool)
+        with self.batch(n) as b:
+            b.state[:] = rows
+            b.ctrl[:] = action
+            try:
+                b.step(nstep=self.task.frame_skip)
+            except mujoco.batch.SimulationError as err:  # those simulations kept their state
+                failed[np.asarray(err.ids)] = True
+            new = b.state.copy()
+            derived = {f: b.bind(f).copy() for f in self._derived}
+            if self.rne:
+                derived["cfrc_ext"] = self._cfrc_ext(b)
+        prev = self._frame(rows, self._unpack_before(before_numbers))
+        d = self._frame(new, derived)
+        task = self.task
+        reward, terminated, metrics = task._transition(prev, d, action, np)
+        obs = np.asarray(task._get_obs(d, np))
+        reward = np.broadcast_to(np.asarray(reward, np.float64), (n,)).copy()
+        terminated = np.broadcast_to(np.asarray(terminated, bool), (n,)).copy()
+        metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (n,)).copy() for k, v in metrics.items()}
+        new_before = self._pack_before(d, n)
+
+        # MuJoCo resets a simulation whose qpos, qvel or qacc is NaN or beyond mjMAXVAL and goes
+        # on stepping it: its clock jumps back, except from time 0, where the bad input shows it.
+        ts = float(self.model.opt.timestep)
+        elapsed = new[:, 0] - rows[:, 0]
+        unstable = failed | (np.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)
+        unstable |= ~(np.abs(rows[:, self._qpos.start : self._qvel.stop]) <= MAXVAL).all(1)
+        unstable |= ~np.isfinite(new).all(1) | ~np.isfinite(obs).all(1) | ~np.isfinite(reward)
+        if unstable.any():
+            new[unstable] = rows[unstable]
+            new_before[unstable] = before_numbers[unstable]
+            obs[unstable] = 0.0
+            reward[unstable] = 0.0
+            terminated[unstable] = False
+            for v in metrics.values():
+                v[unstable] = 0.0
+        metrics["physics_resets"] = unstable.astype(np.float64)
+        return (
+            _words(new).reshape(lead + (-1,)),
+            _words(new_before).reshape(lead + (-1,)),
+            obs.astype(np.float32).reshape(lead + (-1,)),
+            reward.astype(np.float32).reshape(lead),
+            terminated.reshape(lead),
+            unstable.reshape(lead),
+            {k: v.astype(np.float32).reshape(lead) for k, v in metrics.items()},
+        )
+
+    # ---------------------------------------------------------------- interop
+
+    def state_of(self, data: mujoco.MjData) -> NativeState:
+        """The :class:`NativeState` (numpy, unbatched) of a Gymnasium env's ``MjData``, e.g.
+        ``envs.reference.make_native(name).unwrapped.data``: the next step continues from it exactly."""
+        row = np.empty(self.nstate)
+        mujoco.mj_getState(self.model, data, row, _INTEGRATION)
+        d = types.SimpleNamespace(**{f: getattr(data, f) for f in self.task.fields_before})
+        return NativeState(_words(row), _words(self._pack_before(d, 1)[0]))

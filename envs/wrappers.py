@@ -76,7 +76,8 @@ class TimeLimit(Wrapper):
     """Marks ``truncated`` when an episode reaches ``max_steps`` steps.
 
     As in Gymnasium, an episode can be both terminated and truncated on its
-    last step; consumers give termination priority (no bootstrap).
+    last step; consumers give termination priority (no bootstrap). A task that
+    truncates an episode itself (``State.truncated``) is truncated here too.
     """
 
     def __init__(self, env: Env, max_steps: int):
@@ -92,7 +93,10 @@ class TimeLimit(Wrapper):
     def step(self, state: TimeLimitState, action: jax.Array) -> TimeLimitState:
         inner = self.env.step(state.inner, action)
         steps = state.steps + 1
-        return TimeLimitState(inner, steps, steps >= self.max_steps)
+        truncated = steps >= self.max_steps
+        if inner.truncated is not None:
+            truncated = truncated | inner.truncated
+        return TimeLimitState(inner, steps, truncated)
 
 
 # --------------------------------------------------------------------------- batching

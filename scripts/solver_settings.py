@@ -34,7 +34,7 @@ import numpy as np
 
 import envs
 import ppo_jax  # noqa: F401  (sets the XLA:CPU defaults before the backend starts)
-from envs.native import collect_transitions, make_native
+from envs.reference import collect_transitions, make_native
 
 #: One native sample every STRIDE steps, spreading them over episode times.
 STRIDE = 3
@@ -67,7 +67,7 @@ def speed(task: envs.Env, num_envs: int, steps: int) -> dict:
     }
 
 
-def fidelity(task: envs.Env, native: envs.native.Transitions) -> dict:
+def fidelity(task: envs.Env, native: envs.reference.Transitions) -> dict:
     def one_step(qpos, qvel, warm, action):
         return task.step(task.reset_to(qpos, qvel, warm), action)
 

@@ -47,7 +47,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.native import collect_transitions, make_native, physics_state
+from envs.reference import collect_transitions, make_native, physics_state
 
 TASKS = list(envs.GYMNASIUM_IDS)
 
