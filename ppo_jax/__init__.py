@@ -44,7 +44,7 @@ __version__ = "0.1.0"
 
 
 def evaluate(run, episodes: int = 10, backend: str = "gymnasium", seed: int = 0):
-    """Scores a run directory or :class:`TrainResult` in native Gymnasium or in MJX.
+    """Scores a run directory or :class:`TrainResult` in Gymnasium, or in our task on the mjx or native backend.
 
     See :func:`ppo_jax.evaluate.evaluate`; returns an ``EvalReport``.
     """

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 Activation = Literal["tanh", "relu", "silu", "elu"]
+Backend = Literal["mjx", "native"]
 
 #: Fields that become arrays in the train state (see :class:`ppo_jax.algos.ppo.Hyperparams`).
 TRACED_FIELDS = (
@@ -48,6 +49,10 @@ class TrainConfig:
     # ---- task
     env: str = "halfcheetah"
     """Task name (see ``envs.names()``)."""
+    backend: Backend = "mjx"
+    """Physics of the MuJoCo tasks: ``mjx`` (MuJoCo's JAX port; runs on any device, GPUs
+    included) or ``native`` (MuJoCo's C engine through ``mujoco.batch``, stepped from inside
+    the compiled program: several times faster on a CPU, and Gymnasium's physics exactly)."""
     env_kwargs: dict[str, int | float | str] = field(default_factory=dict)
     """Overrides of the task's constructor options, e.g. ``{"iterations": 2}``."""
     episode_length: int | None = None
@@ -187,6 +192,7 @@ class TrainConfig:
 #: The fields that shape the compiled program; a resumed run may not change them.
 STATIC_FIELDS = (
     "env",
+    "backend",
     "env_kwargs",
     "episode_length",
     "num_envs",
@@ -286,7 +292,20 @@ def _validate(c: TrainConfig) -> None:
     import envs
 
     need(c.env in envs.names(), f"env={c.env!r} is not a task; available: {', '.join(envs.names())}")
+    need(
+        c.backend in envs.BACKENDS,
+        f"backend={c.backend!r} is not a physics backend; use 'mjx' (any device, GPUs included) or 'native' (CPU)",
+    )
     envs.check_options(c.env, c.env_kwargs)
+    need(
+        c.backend == "native" or c.env_kwargs.get("threads") is None,
+        "env_kwargs threads is an option of the native backend; add --backend native or drop it",
+    )
+    need(
+        c.backend != "native" or c.num_devices in (None, 1),
+        f"num_devices={c.num_devices} with backend='native': the native backend steps every env from one "
+        "device with a threaded mujoco.batch (which uses every core); drop --num-devices or use 1",
+    )
 
 
 #: Per-task hyperparameters that train well on a 2-core CPU (see README, Results).

@@ -1,10 +1,11 @@
-"""Scoring a trained policy: ``python -m ppo_jax.evaluate RUN_DIR [--episodes 10] [--backend gymnasium|mjx] [--seed S]``.
+"""Scoring a trained policy: ``python -m ppo_jax.evaluate RUN_DIR [--episodes 10] [--backend gymnasium|mjx|native] [--seed S]``.
 
 ``--backend gymnasium`` (the default) plays the run's deterministic policy,
-observation normaliser included, in native Gymnasium
+observation normaliser included, in Gymnasium itself
 (``gymnasium.make("HalfCheetah-v5")`` etc., with the file's own solver), so
-returns compare with published tables. ``--backend mjx`` plays it in our MJX
-task, as the training run's evaluations do.
+returns compare with published tables. ``--backend mjx`` and ``--backend native``
+play it in our task on that physics backend (whichever the run trained on), as
+the training run's evaluations do.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import tyro
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax._modules import make_callable
 
-Backend = Literal["gymnasium", "mjx"]
+Backend = Literal["gymnasium", "mjx", "native"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +76,7 @@ def make_gymnasium_env(cfg: Any) -> Any:
 
     import envs
 
-    kwargs = {k: v for k, v in cfg.env_kwargs.items() if k not in envs.MJX_ONLY_OPTIONS}
+    kwargs = {k: v for k, v in cfg.env_kwargs.items() if k not in envs.PHYSICS_OPTIONS}
     if cfg.episode_length is not None:
         kwargs["max_episode_steps"] = cfg.episode_length
     return gymnasium.make(envs.gymnasium_id(cfg.env), **kwargs)
@@ -108,12 +109,14 @@ def evaluate(run: str | Path | Any, episodes: int = 10, backend: Backend = "gymn
     import jax
 
     import envs
-    from ppo_jax.algos.ppo import make_train
     from ppo_jax.evaluation import make_evaluator
+    from ppo_jax.networks import make_networks
     from ppo_jax.runner import load
 
-    if backend not in ("gymnasium", "mjx"):
-        raise ValueError(f"backend={backend!r} is unknown; use 'gymnasium' or 'mjx'")
+    if backend not in ("gymnasium", *envs.BACKENDS):
+        raise ValueError(
+            f"backend={backend!r} is unknown; use 'gymnasium' (Gymnasium itself), 'mjx' or 'native' (our task on that physics)"
+        )
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1, e.g. 10")
     result = load(run) if isinstance(run, (str, Path)) else run
@@ -125,10 +128,15 @@ def evaluate(run: str | Path | Any, episodes: int = 10, backend: Backend = "gymn
         finally:
             env.close()
         return EvalReport(envs.gymnasium_id(cfg.env), backend, returns, lengths)
-    trainer = make_train(cfg)
-    evaluator = make_evaluator(
-        trainer.env.unwrapped, trainer.networks, episodes, cfg.normalize_observations, cfg.episode_length
+    # The run's physics options hold on the backend it trained on; on the other, the task's defaults.
+    kwargs = (
+        cfg.env_kwargs
+        if backend == cfg.backend
+        else {k: v for k, v in cfg.env_kwargs.items() if k not in envs.PHYSICS_OPTIONS}
     )
+    task = envs.make(cfg.env, backend=backend, **kwargs)
+    networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
+    evaluator = make_evaluator(task, networks, episodes, cfg.normalize_observations, cfg.episode_length)
     res = jax.device_get(
         jax.jit(evaluator)(result.state.params["policy"], result.state.obs_stats, jax.random.PRNGKey(seed))
     )
@@ -144,7 +152,7 @@ class EvalArgs:
     episodes: int = 10
     """Number of episodes."""
     backend: Backend = "gymnasium"
-    """``gymnasium``: native Gymnasium (MuJoCo C); ``mjx``: our MJX task."""
+    """``gymnasium``: Gymnasium itself (MuJoCo C); ``mjx`` / ``native``: our task on that physics backend."""
     seed: int = 0
     """Seed of the first episode's reset (episode i uses seed + i)."""
     json: str | None = None

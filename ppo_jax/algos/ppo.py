@@ -181,8 +181,19 @@ def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
 
 def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     """The devices of ``cfg.num_devices`` (``None``: as many local devices as give each
-    a whole share of the envs and of each minibatch); refuses more than are visible."""
+    a whole share of the envs and of each minibatch); refuses more than are visible.
+    The native backend runs on one CPU device (refused elsewhere)."""
     available = jax.local_devices()
+    if cfg.backend == "native":
+        if available[0].platform != "cpu":
+            raise ValueError(
+                f"backend='native' runs MuJoCo's C engine on the host CPU, but JAX runs on "
+                f"{available[0].platform}; use backend='mjx' there"
+            )
+        # One device; the mujoco.batch threads use the cores. A host callback inside a
+        # shard_map over host devices deadlocks with one PJRT thread per device, and with
+        # three it ran no faster than one device (docs/BENCHMARKS.md, native backend).
+        return tuple(available[:1])
     n = len(available) if cfg.num_devices is None else cfg.num_devices
     if n > len(available):
         raise ValueError(
@@ -197,13 +208,13 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
 
 
 def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
-    """Builds the pure training functions for ``cfg`` on ``task`` (default: ``envs.make(cfg.env)``).
+    """Builds the pure training functions for ``cfg`` on ``task`` (default: ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``).
 
     ``Trainer.chunk`` runs on ``Trainer.devices``. ``Trainer.iteration`` is one
     device's iteration: with one device, the whole iteration on all ``num_envs``
     environments; with several, it runs only inside the chunk's ``shard_map``.
     """
-    task = envs.make(cfg.env, **cfg.env_kwargs) if task is None else task
+    task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs) if task is None else task
     devices = resolve_devices(cfg)
     n_dev = len(devices)
     axis = AXIS if n_dev > 1 else None
