@@ -1,7 +1,7 @@
 """Env-step throughput of one task, from the bare batched step to a whole PPO trainer, ours and Brax's.
 
-    python scripts/bench.py --env halfcheetah --num-envs 256 1024 4096 [--json PATH] [--iterations N]
-        [--iterations-per-chunk K] [--no-brax]
+    python scripts/bench.py --env halfcheetah --num-envs 256 1024 4096 [--backend mjx native] [--json PATH]
+        [--iterations N] [--iterations-per-chunk K] [--no-brax]
 
 Everything runs in one process. For each ``--num-envs`` value the config is
 ``ppo_jax.preset(env, num_envs=n, output_dir=None, progress=False)`` (with
@@ -18,7 +18,15 @@ Brax ``pmap``-s over the same number of local devices.
 Columns (rates are env steps per second of wall time, i.e. ``frame_skip``
 physics steps each; "steady state" means after compiling and one warm-up call):
 
-- ``raw_steps_per_s``: the batched task step under ``jit`` in a ``lax.scan`` of
+- ``backend``: the physics (``--backend``; one row per backend and env count). On
+  ``native`` the trainer runs on one device (the ``mujoco.batch`` threads use the
+  cores) and Brax is not run (its trainer is measured on the ``mjx`` rows).
+- ``raw_steps_per_s``: on ``native``, a bare host loop over the task's own
+  ``mujoco.batch.Batch`` (same model, same threads): ``ctrl`` from uniform random
+  actions, ``step(nstep=frame_skip)``, no JAX, no observation, no reward; the
+  ceiling of anything built on that engine. ``raw_jit_steps_per_s`` is the
+  wrapped step below on the native backend (the callback, observation and reward
+  included). On ``mjx``: the batched task step under ``jit`` in a ``lax.scan`` of
   ``cfg.unroll_length`` steps per call, wrapped exactly as the trainer wraps it
   (``envs.wrap_for_training``: time limit, auto-reset, episode statistics),
   uniform random actions in the action box, no policy. ``raw_compile_s`` is the
@@ -49,6 +57,8 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   the reason in ``brax_skipped``, where it would vmap more than the task's
   ``max_vmap`` envs per device in one call: XLA:CPU stalls there (see
   docs/BENCHMARKS.md), so the command would never finish.
+- ``native_over_mjx_trainer``: on a native row, its trainer rate over the mjx row of the
+  same env count measured earlier in the same run (``--backend mjx native``).
 - ``trainer_over_raw`` = trainer / raw (the fraction of the bare env rate the
   trainer keeps); ``trainer_over_brax`` = trainer / brax (above 1: ours is faster).
 - ``peak_rss_mb``: the process's peak resident memory so far
@@ -127,7 +137,12 @@ def solver_name(task: envs.Env) -> str:
 
 
 def make_config(
-    env: str, num_envs: int, brax: bool, iterations_per_chunk: int | None = None, num_devices: int | None = None
+    env: str,
+    num_envs: int,
+    brax: bool,
+    iterations_per_chunk: int | None = None,
+    num_devices: int | None = None,
+    backend: str = "mjx",
 ) -> tuple[TrainConfig, str | None]:
     """The preset config, with ``num_minibatches`` lowered only if Brax (when ``brax``) could not split it.
 
@@ -135,7 +150,9 @@ def make_config(
     ``num_minibatches`` minibatches, so that count must divide them.
     Returns the config and a note when it was changed.
     """
-    cfg = ppo_jax.preset(env, num_envs=num_envs, output_dir=None, progress=False, num_devices=num_devices)
+    cfg = ppo_jax.preset(
+        env, num_envs=num_envs, output_dir=None, progress=False, num_devices=num_devices, backend=backend
+    )
     if iterations_per_chunk:
         cfg = cfg.replace(iterations_per_chunk=iterations_per_chunk)
     per_device = num_envs // len(resolve_devices(cfg))
@@ -238,6 +255,27 @@ def measure_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) ->
         "raw_compile_s": compile_s,
         "peak_rss_mb_after_raw": peak_rss_mb(),
     }
+
+
+def measure_native_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
+    """The bare host loop over the native task's own ``mujoco.batch.Batch`` (see ``raw_steps_per_s``)."""
+    cfg, physics = trainer.config, task.unwrapped.physics
+    n = cfg.num_envs
+    rows, _ = fresh_state(trainer, key).env_state.inner.inner.inner.physics.numbers()
+    rng = np.random.default_rng(cfg.seed)
+    low, high = task.action_low.astype(np.float64), task.action_high.astype(np.float64)
+    actions = rng.uniform(low, high, (cfg.unroll_length, n, task.action_size))
+    steps = calls * cfg.unroll_length
+    with physics.batch(n) as b:
+        b.state[:] = rows
+        b.ctrl[:] = actions[0]
+        b.step(nstep=task.frame_skip)  # warm-up
+        t0 = time.perf_counter()
+        for t in range(steps):
+            b.ctrl[:] = actions[t % cfg.unroll_length]
+            b.step(nstep=task.frame_skip)
+        wall = time.perf_counter() - t0
+    return {"raw_steps_per_s": steps * n / wall, "raw_compile_s": 0.0, "peak_rss_mb_after_raw": peak_rss_mb()}
 
 
 def measure_rollout(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
@@ -456,6 +494,9 @@ def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) 
 
 # ---------------------------------------------------------------------------- driver
 
+#: The rows measured so far in this process (a native row is compared with the mjx row of its env count).
+_ROWS: list[Row] = []
+
 
 def measure(
     env: str,
@@ -464,12 +505,15 @@ def measure(
     brax: bool,
     iterations_per_chunk: int | None = None,
     num_devices: int | None = None,
+    backend: str = "mjx",
 ) -> Row:
-    """Every measurement of one env count; raises on failure."""
-    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices)
+    """Every measurement of one backend and env count; raises on failure."""
+    native = backend == "native"
+    brax = brax and not native
+    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend)
     if note:
         print(f"[{env} {num_envs}] {note}", flush=True)
-    task = envs.make(cfg.env, **cfg.env_kwargs)
+    task = envs.make(cfg.env, backend=backend, **cfg.env_kwargs)
     t0 = time.perf_counter()
     trainer = make_train(cfg, task)
     build_s = time.perf_counter() - t0
@@ -477,6 +521,7 @@ def measure(
     key = jax.random.PRNGKey(cfg.seed)
     calls = iterations * cfg.iterations_per_chunk  # the env steps of the trainer's timed part
     row: Row = {
+        "backend": backend,
         "env": env,
         "num_envs": num_envs,
         "num_devices": n_dev,
@@ -487,15 +532,19 @@ def measure(
         "timed_env_steps": iterations * cfg.steps_per_chunk,
     }
     phases: list[tuple[str, Callable[[], Row]]] = [
-        ("raw", lambda: measure_raw(trainer, task, key, calls)),
+        ("raw", lambda: (measure_native_raw if native else measure_raw)(trainer, task, key, calls)),
         ("rollout", lambda: measure_rollout(trainer, task, key, calls)),
         ("trainer", lambda: measure_trainer(trainer, key, iterations, build_s)),
     ]
+    if native:
+        raw_jit = lambda: {f"{k[:3]}_jit{k[3:]}": v for k, v in measure_raw(trainer, task, key, calls).items()}  # noqa: E731
+        phases.insert(1, ("raw_jit", raw_jit))
     stall = brax_stalls(task, num_envs // n_dev) if brax else None
     if brax and not stall:
         phases.append(("brax", lambda: measure_brax(cfg, task, n_dev, iterations)))
     else:
-        row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=stall or "--no-brax")
+        skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax"
+        row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=skipped)
         if stall:
             print(f"[{env} {num_envs}] Brax skipped: {stall}", flush=True)
     for name, run in phases:
@@ -503,6 +552,9 @@ def measure(
         row.update(run())
     row["peak_rss_mb"] = peak_rss_mb()
     row["trainer_over_raw"] = row["trainer_steps_per_s"] / row["raw_steps_per_s"]
+    mjx_row = next((r for r in _ROWS if r["backend"] == "mjx" and r["num_envs"] == num_envs and r["env"] == env), None)
+    if native and mjx_row:
+        row["native_over_mjx_trainer"] = row["trainer_steps_per_s"] / mjx_row["trainer_steps_per_s"]
     brax_rate = row["brax_steps_per_s"]
     row["trainer_over_brax"] = row["trainer_steps_per_s"] / brax_rate if brax_rate else None
     return row
@@ -523,15 +575,18 @@ def header() -> str:
 
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     # (key, title, format)
+    ("backend", "backend", "s"),
     ("num_envs", "envs", "d"),
     ("num_devices", "dev", "d"),
     ("solver", "solver", "s"),
     ("raw_steps_per_s", "raw/s", ",.0f"),
+    ("raw_jit_steps_per_s", "raw jit/s", ",.0f"),
     ("rollout_steps_per_s", "rollout/s", ",.0f"),
     ("trainer_steps_per_s", "trainer/s", ",.0f"),
     ("brax_steps_per_s", "brax/s", ",.0f"),
     ("trainer_over_raw", "tr/raw", ".2f"),
     ("trainer_over_brax", "tr/brax", ".2f"),
+    ("native_over_mjx_trainer", "nat/mjx", ".2f"),
     ("raw_compile_s", "raw c.s", ".1f"),
     ("trainer_compile_s", "tr c.s", ".1f"),
     ("brax_compile_s", "brax c.s", ".1f"),
@@ -570,6 +625,9 @@ def main() -> None:
         help="training iterations per timed chunk / Brax epoch (default: the preset's)",
     )
     parser.add_argument("--num-devices", type=int, help="devices to split the batch over (default: the trainer's)")
+    parser.add_argument(
+        "--backend", nargs="+", default=["mjx"], choices=envs.BACKENDS, help="physics backends, a row each"
+    )
     parser.add_argument("--json", help="write the rows (a list, one object per env count) here")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
     args = parser.parse_args()
@@ -577,11 +635,14 @@ def main() -> None:
         parser.error("--iterations must be >= 1")
 
     print(header(), flush=True)
-    rows: list[Row] = []
+    rows = _ROWS
     for n in args.num_envs:
-        rows.append(
-            measure(args.env, n, args.iterations, not args.no_brax, args.iterations_per_chunk, args.num_devices)
-        )
+        for backend in args.backend:
+            rows.append(
+                measure(
+                    args.env, n, args.iterations, not args.no_brax, args.iterations_per_chunk, args.num_devices, backend
+                )
+            )
         print(json.dumps(rows[-1]), flush=True)  # each row as soon as it is measured
         if args.json:
             with open(args.json, "w") as f:
