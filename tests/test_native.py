@@ -1,0 +1,304 @@
+"""The native backend (MuJoCo's C engine through ``mujoco.batch``) against Gymnasium itself.
+
+Gymnasium's ``v5`` environments are the reference: the same model files with their own
+solver settings, stepped by ``mj_step`` one environment at a time in float64. From the
+exact MuJoCo state Gymnasium holds before a step (``envs.native.NativePhysics.state_of``)
+and the same float32 action, one compiled native step of the whole batch must give what
+``gymnasium.make("<Task>-v5").step`` returned, bit for bit at our float32 outputs
+(observation, reward, every reward term and scalar ``info`` entry, termination), and the
+very same float64 state Gymnasium is left in.
+"""
+
+from __future__ import annotations
+
+import types
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+import ppo_jax
+from envs.base import State
+from envs.native import NativeState
+from envs.reference import make_native
+
+TASKS = list(envs.GYMNASIUM_IDS)
+SAMPLES = 64
+STRIDE = 3
+
+
+def _state(task, physics: NativeState, n: int) -> State:
+    """A batched native ``State`` at ``physics`` (the other fields are not read by ``step``)."""
+    return State(
+        physics,
+        jnp.zeros((n, task.observation_size)),
+        jnp.zeros(n),
+        jnp.zeros(n, bool),
+        {k: jnp.zeros(n) for k in task.metric_names},
+        jnp.zeros((n, 2), jnp.uint32),
+        truncated=jnp.zeros(n, bool),
+    )
+
+
+def _gymnasium_steps(name: str, task) -> tuple[list, list, list, list]:
+    """Every ``STRIDE``-th step of a seeded random-action Gymnasium rollout (reset at episode
+    ends): the native state before it, the action, what ``step`` returned, and the state after."""
+    env = make_native(name)
+    u = env.unwrapped
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    before, actions, outputs, after = [], [], [], []
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    t = 0
+    while len(before) < SAMPLES:
+        action = env.action_space.sample()
+        start = task.physics.state_of(u.data) if t % STRIDE == 0 else None
+        obs, reward, terminated, truncated, info = env.step(action)
+        if start is not None:
+            row = np.empty(mujoco.mj_stateSize(u.model, spec))
+            mujoco.mj_getState(u.model, u.data, row, spec)
+            before.append(start)
+            actions.append(action)
+            outputs.append((obs, reward, terminated, info))
+            after.append(row)
+        t += 1
+        if terminated or truncated:
+            env.reset()
+    env.close()
+    return before, actions, outputs, after
+
+
+@pytest.fixture(scope="module")
+def native_tasks():
+    cache: dict[str, envs.Env] = {}
+
+    def get(name: str) -> envs.Env:
+        if name not in cache:
+            cache[name] = envs.make(name, backend="native")
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_one_step_equals_gymnasium_bit_for_bit(name, native_tasks):
+    task = native_tasks(name)
+    reference = gymnasium.make(envs.gymnasium_id(name)).unwrapped.model.opt
+    assert (task.mj_model.opt.solver, task.iterations, task.ls_iterations) == (
+        reference.solver,
+        reference.iterations,
+        reference.ls_iterations,
+    ), "the file's own solver settings"
+    before, actions, outputs, after = _gymnasium_steps(name, task)
+    physics = jax.tree.map(lambda *x: np.stack(x), *before)
+    out = jax.device_get(jax.jit(jax.vmap(task.step))(_state(task, physics, SAMPLES), np.stack(actions)))
+
+    np.testing.assert_array_equal(out.obs, np.stack([o[0] for o in outputs]).astype(np.float32))
+    np.testing.assert_array_equal(out.reward, np.array([o[1] for o in outputs], np.float32))
+    np.testing.assert_array_equal(out.terminated, np.array([o[2] for o in outputs]))
+    scalars = sorted(k for k in outputs[0][3] if np.ndim(outputs[0][3][k]) == 0)
+    assert set(scalars) <= set(out.metrics), f"info entries not reported: {set(scalars) - set(out.metrics)}"
+    for k in scalars:
+        ref = np.array([o[3][k] for o in outputs], np.float32)
+        np.testing.assert_array_equal(out.metrics[k], ref, err_msg=k)
+    rows, _ = NativeState(out.physics.integration, out.physics.before).numbers()
+    np.testing.assert_array_equal(rows, np.stack(after), err_msg="the float64 state after the step")
+    assert not out.truncated.any() and not out.metrics["physics_resets"].any()
+    if name == "hopper":
+        assert out.terminated.any(), "the samples include terminating steps"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_reset_equals_gymnasium(name, native_tasks):
+    """Our reset at given ``(qpos, qvel)`` is Gymnasium's ``reset`` then ``set_state`` there."""
+    task = native_tasks(name)
+    keys = jax.random.split(jax.random.PRNGKey(1), 8)
+    qpos, qvel = jax.device_get(jax.vmap(task._reset_qpos_qvel)(keys))
+    ours = jax.device_get(jax.jit(jax.vmap(task.physics.reset))(qpos, qvel, keys))
+    env = make_native(name)
+    u = env.unwrapped
+    for i in range(len(keys)):
+        env.reset(seed=i)
+        u.set_state(qpos[i].astype(np.float64), qvel[i].astype(np.float64))
+        np.testing.assert_array_equal(ours.obs[i], u._get_obs().astype(np.float32))
+        for k, v in u._get_reset_info().items():
+            if np.ndim(v) == 0:
+                assert ours.metrics[k][i] == np.float32(v), k
+    env.close()
+
+
+def test_same_numbers_at_any_thread_count():
+    """The callback is a pure function of its inputs: 1 and 3 threads give the same bits."""
+    one, three = envs.make("hopper", backend="native", threads=1), envs.make("hopper", backend="native", threads=3)
+    keys = jax.random.split(jax.random.PRNGKey(0), 16)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (5, 16, 3), minval=-1.0, maxval=1.0)
+
+    def run(task):
+        step = jax.jit(jax.vmap(task.step))
+        s = jax.jit(jax.vmap(task.reset))(keys)
+        for a in actions:
+            s = step(s, a)
+        return jax.device_get(s)
+
+    jax.tree.map(np.testing.assert_array_equal, run(one), run(three))
+
+
+def test_an_unstable_simulation_is_contained():
+    """A blown-up environment ends its episode (truncated) at its last state, is counted, and
+    leaves the batch's other environments as they would have been."""
+    task = envs.make("hopper", backend="native")
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    s = jax.jit(jax.vmap(task.reset))(keys)
+    s = s.replace(physics=jax.device_get(s.physics))
+    rows, before = s.physics.numbers()
+    bad = rows.copy()
+    bad[1, task.physics._qvel] = 1e30  # MuJoCo resets such a simulation, with a warning
+    bad[2, task.physics._qpos.start] = np.nan
+    broken = s.replace(physics=NativeState(bad.view(np.uint32), before.view(np.uint32)))
+    action = jnp.full((4, 3), 0.5)
+    step = jax.jit(jax.vmap(task.step))
+    out, ref = jax.device_get(step(broken, action)), jax.device_get(step(s, action))
+    np.testing.assert_array_equal(out.truncated, [False, True, True, False])
+    np.testing.assert_array_equal(out.metrics["physics_resets"], [0.0, 1.0, 1.0, 0.0])
+    assert np.isfinite(out.obs).all() and np.isfinite(out.reward).all()
+    np.testing.assert_array_equal(out.physics.integration[1:3], bad[1:3].view(np.uint32), "kept its last state")
+    for i in (0, 3):
+        np.testing.assert_array_equal(out.obs[i], ref.obs[i])
+        np.testing.assert_array_equal(out.physics.integration[i], ref.physics.integration[i])
+
+    # In training, the auto-reset starts a new episode there and the count reaches the metrics.
+    env = envs.wrap_for_training(task, 4)
+    st = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    inner = st.inner.inner.inner
+    st = st.replace(inner=st.inner.replace(inner=st.inner.inner.replace(inner=inner.replace(physics=broken.physics))))
+    nxt = jax.device_get(jax.jit(env.step)(st, action))
+    np.testing.assert_array_equal(nxt.truncated, [False, True, True, False])
+    np.testing.assert_array_equal(nxt.completed, [False, True, True, False])
+    np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
+
+
+def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
+    """``jax.vmap`` over seeds of a batched native env: one host call steps every seed's envs,
+    and each seed's numbers are those of stepping it alone."""
+    task = envs.make("halfcheetah", backend="native")
+    env = envs.wrap_for_eval(task, 3)
+    calls: list[int] = []
+    host_step = task.physics._host_step
+
+    def counting(integration, before, action):
+        calls.append(int(np.prod(action.shape[:-1])))
+        return host_step(integration, before, action)
+
+    monkeypatch.setattr(task.physics, "_host_step", counting)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    action = jnp.full((3, 6), 0.3)
+    both = jax.device_get(jax.jit(jax.vmap(lambda k: env.step(env.reset(k), action)))(keys))
+    assert calls == [6], calls
+    for i in range(2):
+        alone = jax.device_get(jax.jit(lambda k: env.step(env.reset(k), action))(keys[i]))
+        np.testing.assert_array_equal(both.obs[i], alone.obs)
+
+
+@pytest.mark.parametrize("backend", envs.BACKENDS)
+def test_wrapper_semantics_on_both_backends(backend):
+    """Time limit, final observation, auto-reset and episode statistics of a real task."""
+    task = envs.make("halfcheetah", backend=backend)
+    env = envs.wrap_for_training(task, 4, episode_length=3)
+    step, s = jax.jit(env.step), jax.jit(env.reset)(jax.random.PRNGKey(0))
+    s = jax.jit(env.refresh)(s)
+    pool_obs = np.asarray(s.inner.pool.obs)
+    rewards = []
+    for t in range(3):
+        s = step(s, jnp.full((4, 6), 0.5))
+        rewards.append(np.asarray(s.inner.reward))
+        assert s.truncated.all() == (t == 2) and not s.inner.terminated.any()
+    np.testing.assert_allclose(np.asarray(s.completed_return), np.sum(rewards, 0), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(s.completed_length), [3] * 4)
+    np.testing.assert_array_equal(np.asarray(s.obs), pool_obs, "the next episode starts from the pool")
+    assert not np.allclose(np.asarray(s.final_obs), pool_obs), "the real final observation is kept"
+    s = step(s, jnp.full((4, 6), 0.5))
+    assert not s.completed.any() and np.asarray(s.episode_length).tolist() == [1] * 4
+
+
+def test_bad_backend_input_is_refused():
+    with pytest.raises(ValueError, match="unknown physics backend 'bullet'"):
+        envs.make("hopper", backend="bullet")
+    with pytest.raises(ValueError, match="backend='bullet' is not a physics backend"):
+        ppo_jax.TrainConfig(env="hopper", backend="bullet")
+    with pytest.raises(ValueError, match="MJX does not implement PGS"):
+        envs.make("humanoid", solver="pgs")
+    with pytest.raises(ValueError, match="threads.*native backend"):
+        ppo_jax.TrainConfig(env="hopper", env_kwargs={"threads": 2})
+    with pytest.raises(ValueError, match="with backend=..., not as a task option"):
+        envs.make("hopper", backend="native", **{"solver": "newton"}) and envs.check_options("hopper", {"backend": "x"})
+
+
+def test_native_on_an_accelerator_is_refused(monkeypatch):
+    from ppo_jax.algos import ppo
+
+    gpu = types.SimpleNamespace(platform="gpu")
+    monkeypatch.setattr(ppo.jax, "local_devices", lambda: [gpu])
+    with pytest.raises(ValueError, match="use backend='mjx' there"):
+        ppo.resolve_devices(ppo_jax.TrainConfig(env="hopper", backend="native"))
+
+
+NATIVE_SMALL = dict(
+    env="hopper",
+    backend="native",
+    num_envs=16,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    iterations_per_chunk=2,
+    num_eval_envs=4,
+    episode_length=50,
+    progress=False,
+)
+
+
+def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
+    cfg = ppo_jax.TrainConfig(**NATIVE_SMALL, output_dir=str(tmp_path))
+    trainer = ppo_jax.make_train(cfg)
+    assert len(trainer.devices) == 1 and trainer.devices[0].platform == "cpu"
+    traces = []
+    step = jax.jit(lambda s: (traces.append(1), trainer.chunk(s))[1], donate_argnums=0)
+    state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    state, _ = step(state)
+    state, _ = step(state)
+    jax.block_until_ready(state)
+    assert len(traces) == 1
+
+    per_chunk = cfg.steps_per_chunk
+    straight = ppo_jax.train(cfg.replace(total_timesteps=2 * per_chunk, run_name="straight"))
+    ppo_jax.train(cfg.replace(total_timesteps=per_chunk, run_name="split"))
+    resumed = ppo_jax.train(
+        cfg.replace(total_timesteps=2 * per_chunk, run_name="split", resume=str(tmp_path / "split"))
+    )
+    assert int(resumed.state.iteration) == int(straight.state.iteration) == 4
+    for a, b in zip(
+        jax.tree.leaves(jax.device_get(straight.state)), jax.tree.leaves(jax.device_get(resumed.state)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert isinstance(resumed.state.env_state.inner.inner.inner.physics, NativeState)
+
+    # Scored on either backend and in Gymnasium.
+    for backend in ("native", "mjx", "gymnasium"):
+        report = ppo_jax.evaluate(tmp_path / "split", episodes=2, backend=backend)
+        assert len(report.returns) == 2 and np.isfinite(report.returns).all(), backend
+        assert (report.lengths <= 50).all() and (report.lengths >= 1).all(), backend
+
+
+def test_native_halfcheetah_learns_to_run():
+    """400k env steps of the halfcheetah preset on the native backend (about 40 s on 2 cores)."""
+    cfg = ppo_jax.preset(
+        "halfcheetah", backend="native", total_timesteps=400_000, output_dir=None, progress=False, eval_every=0
+    )
+    result = ppo_jax.train(cfg)
+    returns = result.evals["return"]
+    assert abs(returns[0]) < 50, returns
+    assert returns[-1] > 300, returns
+    assert np.all(result.metrics["env/physics_resets"][1:] == 0)
