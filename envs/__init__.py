@@ -41,8 +41,17 @@ GYMNASIUM_IDS: dict[str, str] = {
 #: The physics backends of the MuJoCo tasks (see ``envs.mujoco``).
 BACKENDS = ("mjx", "native")
 
-#: Task options that configure the physics backend (Gymnasium's constructors do not take them).
-PHYSICS_OPTIONS = ("backend", "solver", "iterations", "ls_iterations", "threads")
+#: Options of every MuJoCo task that configure its physics backend (Gymnasium's constructors do not take them).
+PHYSICS_OPTIONS = ("solver", "iterations", "ls_iterations", "threads")
+
+
+def check_backend(backend: str) -> None:
+    """Raises ``ValueError`` naming the backends for an unknown one."""
+    if backend not in BACKENDS:
+        raise ValueError(
+            f"unknown physics backend {backend!r}; use 'mjx' (MuJoCo's JAX port: any device, GPUs included) "
+            "or 'native' (MuJoCo's C engine: the fast one on a CPU)"
+        )
 
 
 def gymnasium_id(name: str) -> str:
@@ -94,14 +103,15 @@ def check_options(name: str, overrides: Mapping[str, Any]) -> None:
     valid = options(name)
     unknown = sorted(set(overrides) - set(valid))
     if unknown:
-        raise ValueError(f"task {name!r} has no option {', '.join(unknown)}; its options are: {', '.join(valid)}")
-    if "backend" in overrides:
-        raise ValueError(f"choose task {name!r}'s physics with backend=..., not as a task option")
+        hint = " (choose the physics with backend=..., --backend on the command line)" if "backend" in unknown else ""
+        raise ValueError(
+            f"task {name!r} has no option {', '.join(unknown)}{hint}; its options are: {', '.join(valid)}"
+        )
 
 
 def is_mujoco(name: str) -> bool:
     """Whether task ``name`` is simulated by MuJoCo (and so has a physics backend)."""
-    return "backend" in getattr(get_class(name), "physics_options", ())
+    return hasattr(get_class(name), "physics_options")
 
 
 def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
@@ -113,11 +123,7 @@ def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
     same on both. Raises ``ValueError`` for an unknown backend, naming the task's
     valid options for an unknown override, and listing the tasks for an unknown name.
     """
-    if backend not in BACKENDS:
-        raise ValueError(
-            f"unknown physics backend {backend!r}; use 'mjx' (MuJoCo's JAX port: any device, GPUs included) "
-            "or 'native' (MuJoCo's C engine: the fast one on a CPU)"
-        )
+    check_backend(backend)
     check_options(name, overrides)
     cls = get_class(name)
     return cls(backend=backend, **overrides) if is_mujoco(name) else cls(**overrides)
@@ -127,6 +133,8 @@ __all__ = [
     "Env",
     "State",
     "BACKENDS",
+    "PHYSICS_OPTIONS",
+    "check_backend",
     "check_options",
     "get_class",
     "is_mujoco",

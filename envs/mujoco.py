@@ -57,6 +57,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
+from envs import PHYSICS_OPTIONS, check_backend
 from envs.base import Env, State
 
 SOLVERS: dict[str, mujoco.mjtSolver] = {
@@ -89,8 +90,8 @@ class MujocoEnv(Env):
         environments (``None``: every core this process may use).
     """
 
-    #: The keyword options every MuJoCo task takes besides its own (see ``envs.check_options``).
-    physics_options: tuple[str, ...] = ("backend", "solver", "iterations", "ls_iterations", "threads")
+    #: The keyword options every MuJoCo task takes besides its own and ``backend`` (see ``envs.check_options``).
+    physics_options: tuple[str, ...] = PHYSICS_OPTIONS
     #: MJX's (solver, iterations, line-search iterations) for this task.
     mjx_solver: tuple[str, int, int] = ("newton", 4, 8)
     #: Derived ``MjData`` fields that ``_get_obs`` and ``_transition`` read after a step
@@ -120,8 +121,7 @@ class MujocoEnv(Env):
         ls_iterations: int | None = None,
         threads: int | None = None,
     ) -> None:
-        if backend not in ("mjx", "native"):
-            raise ValueError(f"unknown physics backend {backend!r}; use 'mjx' or 'native'")
+        check_backend(backend)
         path = asset_path(xml_file)
         if not os.path.exists(path):
             raise FileNotFoundError(f"MJCF file {path} does not exist")

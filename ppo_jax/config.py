@@ -292,10 +292,7 @@ def _validate(c: TrainConfig) -> None:
     import envs
 
     need(c.env in envs.names(), f"env={c.env!r} is not a task; available: {', '.join(envs.names())}")
-    need(
-        c.backend in envs.BACKENDS,
-        f"backend={c.backend!r} is not a physics backend; use 'mjx' (any device, GPUs included) or 'native' (CPU)",
-    )
+    envs.check_backend(c.backend)
     envs.check_options(c.env, c.env_kwargs)
     need(
         c.backend == "native" or c.env_kwargs.get("threads") is None,

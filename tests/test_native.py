@@ -227,14 +227,16 @@ def test_wrapper_semantics_on_both_backends(backend):
 def test_bad_backend_input_is_refused():
     with pytest.raises(ValueError, match="unknown physics backend 'bullet'"):
         envs.make("hopper", backend="bullet")
-    with pytest.raises(ValueError, match="backend='bullet' is not a physics backend"):
+    with pytest.raises(ValueError, match="unknown physics backend 'bullet'"):
         ppo_jax.TrainConfig(env="hopper", backend="bullet")
     with pytest.raises(ValueError, match="MJX does not implement PGS"):
         envs.make("humanoid", solver="pgs")
     with pytest.raises(ValueError, match="threads.*native backend"):
         ppo_jax.TrainConfig(env="hopper", env_kwargs={"threads": 2})
-    with pytest.raises(ValueError, match="with backend=..., not as a task option"):
-        envs.make("hopper", backend="native", **{"solver": "newton"}) and envs.check_options("hopper", {"backend": "x"})
+    with pytest.raises(ValueError, match="no option backend"):
+        ppo_jax.TrainConfig(env="hopper", env_kwargs={"backend": "native"})
+    with pytest.raises(ValueError, match="num_devices=2 with backend='native'"):
+        ppo_jax.TrainConfig(env="hopper", backend="native", num_devices=2)
 
 
 def test_native_on_an_accelerator_is_refused(monkeypatch):
@@ -302,3 +304,30 @@ def test_native_halfcheetah_learns_to_run():
     assert abs(returns[0]) < 50, returns
     assert returns[-1] > 300, returns
     assert np.all(result.metrics["env/physics_resets"][1:] == 0)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_every_task_trains_and_scores_on_native(name, tmp_path):
+    """A few iterations of every task on the native backend, then scoring it in Gymnasium."""
+    cfg = ppo_jax.TrainConfig(
+        env=name,
+        backend="native",
+        num_envs=8,
+        unroll_length=4,
+        num_minibatches=2,
+        update_epochs=1,
+        iterations_per_chunk=2,
+        total_timesteps=64,
+        num_eval_envs=2,
+        episode_length=20,
+        progress=False,
+        output_dir=str(tmp_path),
+        run_name="r",
+    )
+    result = ppo_jax.train(cfg)
+    assert int(result.state.iteration) == 2
+    for k, v in result.metrics.items():
+        if k.startswith(("train/", "rollout/")):
+            assert np.all(np.isfinite(v[1:])), k
+    report = ppo_jax.evaluate(tmp_path / "r", episodes=2, backend="gymnasium")
+    assert np.isfinite(report.returns).all() and (report.lengths <= 20).all()
