@@ -127,8 +127,11 @@ class NativePhysics:
         self.nbefore = sum(math.prod(self._shapes[f]) for f in task.fields_before)
         self._derived = tuple(f for f in task.fields if f != "cfrc_ext")
         self._pool: dict[int, list[mujoco.batch.Batch]] = {}
+        # Each Batch's MjData for mj_rnePostConstraint. Kept here, not in a threading.local:
+        # callbacks run on XLA's threads, whose Python thread state (and its thread-locals)
+        # is torn down after every call, and an MjData freed there crashes the process.
+        self._scratch: dict[int, mujoco.MjData] = {}
         self._lock = threading.Lock()
-        self._data = threading.local()  # each thread's MjData for mj_rnePostConstraint
 
     # ---------------------------------------------------------------- in the program
 
@@ -202,6 +205,9 @@ class NativePhysics:
             b = mujoco.batch.Batch(self.model, nsim=nsim, nthread=self.threads, persistent=self.rne)
             for f in self._derived:  # bound before the first call, so that every call refreshes them
                 b.bind(f)
+            if self.rne:
+                with self._lock:
+                    self._scratch[id(b)] = mujoco.MjData(self.model)
         try:
             yield b
         finally:
@@ -228,9 +234,7 @@ class NativePhysics:
 
     def _cfrc_ext(self, b: mujoco.batch.Batch) -> np.ndarray:
         """``mj_rnePostConstraint``'s ``cfrc_ext`` of every simulation after its last call."""
-        data = getattr(self._data, "value", None)
-        if data is None:
-            data = self._data.value = mujoco.MjData(self.model)
+        data = self._scratch[id(b)]
         out = np.empty((b.nsim,) + self._shapes["cfrc_ext"])
         for i in range(b.nsim):
             b.get_data(i, data)
@@ -240,6 +244,7 @@ class NativePhysics:
 
     def _host_reset(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple[Any, ...]:
         """Gymnasium's reset at ``(qpos, qvel)``: ``mj_resetData``, set them, ``mj_forward``."""
+        qpos, qvel = np.asarray(qpos), np.asarray(qvel)  # callbacks receive jax.Arrays: no JAX work in here
         lead = qpos.shape[:-1]
         n = math.prod(lead)
         with self.batch(n) as b:
@@ -273,6 +278,7 @@ class NativePhysics:
 
     def _host_step(self, integration: np.ndarray, before: np.ndarray, action: np.ndarray) -> tuple[Any, ...]:
         """One env step of every environment: ``ctrl = action``, ``frame_skip`` substeps."""
+        integration, before, action = np.asarray(integration), np.asarray(before), np.asarray(action)
         lead = action.shape[:-1]
         n = math.prod(lead)
         rows = _f64(integration.reshape(n, -1))
