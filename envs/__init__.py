@@ -104,9 +104,7 @@ def check_options(name: str, overrides: Mapping[str, Any]) -> None:
     unknown = sorted(set(overrides) - set(valid))
     if unknown:
         hint = " (choose the physics with backend=..., --backend on the command line)" if "backend" in unknown else ""
-        raise ValueError(
-            f"task {name!r} has no option {', '.join(unknown)}{hint}; its options are: {', '.join(valid)}"
-        )
+        raise ValueError(f"task {name!r} has no option {', '.join(unknown)}{hint}; its options are: {', '.join(valid)}")
 
 
 def is_mujoco(name: str) -> bool:
