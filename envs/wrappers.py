@@ -112,7 +112,7 @@ class Batch(Wrapper):
 
     ``reset`` takes one key and splits it into one key per environment. More
     than ``max_vmap`` environments (default: the task's ``max_vmap`` attribute,
-    if it has one, e.g. :attr:`envs.mujoco.MjxEnv.max_vmap`) are stepped as a
+    if it has one, e.g. :attr:`envs.mujoco.MujocoEnv.max_vmap`) are stepped as a
     ``lax.map`` over equal groups of at most that many; the results are the same.
     """
 

@@ -413,7 +413,7 @@ def brax_stalls(task: envs.Env, per_device: int) -> str | None:
     """Why Brax's PPO would stall at ``per_device`` envs per device, or ``None``.
 
     Brax vmaps all of a device's environments in one call. From about the task's
-    ``max_vmap`` (``envs.mujoco.MjxEnv.max_vmap``) environments per call, MJX's
+    ``max_vmap`` (``envs.mujoco.MujocoEnv.max_vmap``) environments per call, MJX's
     batched LAPACK Cholesky waits forever on XLA:CPU's busy thread pool (see
     docs/BENCHMARKS.md); ours steps such batches in groups, Brax cannot.
     """
