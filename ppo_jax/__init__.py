@@ -1,15 +1,30 @@
-"""ppo_jax: PPO for MuJoCo tasks on MJX where one training iteration is one XLA program.
+"""ppo_jax: PPO, A2C and TRPO for MuJoCo tasks, where one training iteration is one XLA program.
 
 >>> import ppo_jax
->>> cfg = ppo_jax.TrainConfig(env="pointmass", total_timesteps=100_000, output_dir=None)
+>>> cfg = ppo_jax.preset("pointmass", algo="trpo", output_dir=None)
 >>> result = ppo_jax.train(cfg)
 >>> action = result.policy(obs)
+>>> ppo_jax.evaluate(result, backend="mjx").mean_return
+
+Process-wide settings. Importing ``ppo_jax`` (which every entry point and
+script does first) changes two environment variables, and only if they are
+not set already and JAX's backends have not started:
+
+- ``PJRT_NPROC=1``: XLA:CPU's LAPACK thread pool can deadlock MJX's Newton
+  solver at large batches with more than one PJRT thread; one is also faster.
+- ``XLA_FLAGS += --xla_force_host_platform_device_count=N``, ``N`` the cores
+  this process may use (or ``$PPO_JAX_HOST_DEVICES``): XLA:CPU runs one
+  batched MJX step on one core, and one host device per core lets the trainer
+  split the env batch over the cores (``TrainConfig.num_devices``). A device
+  count already in ``XLA_FLAGS`` is kept.
+
+Nothing else in the package changes process state at import time; the
+command-line entry points also turn on JAX's persistent compilation cache
+(``$PPO_JAX_CACHE``, see :func:`ppo_jax.train.enable_compilation_cache`).
 """
 
 import os as _os
 
-# XLA:CPU's LAPACK thread pool can deadlock MJX's Newton solver at large
-# batches with more than one PJRT thread; one is also faster here.
 _os.environ.setdefault("PJRT_NPROC", "1")
 
 
@@ -24,34 +39,23 @@ def _host_devices() -> int:
         return _os.cpu_count() or 1
 
 
-# XLA:CPU runs one batched MJX step on one core. One host device per core lets
-# the trainer split the env batch over the cores (TrainConfig.num_devices).
-# This takes effect only if JAX's backends have not started yet; a device count
-# already in XLA_FLAGS is kept.
 if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (
         _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_host_devices()}"
     ).strip()
 
-from ppo_jax import gae, losses  # noqa: E402
-from ppo_jax.algos.ppo import Hyperparams, Trainer, TrainState, make_train  # noqa: E402
+# `ppo_jax.evaluate` is the scoring function: the module of that name (for
+# `python -m ppo_jax.evaluate`) is callable as it (see ppo_jax/_modules.py).
+import ppo_jax.evaluate  # noqa: E402, F401  (binds ppo_jax.evaluate)
+from ppo_jax import algos, gae, losses  # noqa: E402
+from ppo_jax.algos.base import Hyperparams  # noqa: E402
 from ppo_jax.checkpoint import CheckpointError  # noqa: E402
 from ppo_jax.config import PRESETS, TrainConfig, preset  # noqa: E402
 from ppo_jax.runner import TrainingDiverged, TrainResult, load  # noqa: E402
 from ppo_jax.runner import run as train  # noqa: E402
+from ppo_jax.trainer import Trainer, TrainState, make_train  # noqa: E402
 
-__version__ = "0.1.0"
-
-
-def evaluate(run, episodes: int = 10, backend: str = "gymnasium", seed: int = 0):
-    """Scores a run directory or :class:`TrainResult` in Gymnasium, or in our task on the mjx or native backend.
-
-    See :func:`ppo_jax.evaluate.evaluate`; returns an ``EvalReport``.
-    """
-    import importlib
-
-    return importlib.import_module("ppo_jax.evaluate").evaluate(run, episodes, backend, seed)
-
+__version__ = "0.2.0"
 
 __all__ = [
     "PRESETS",
@@ -62,6 +66,7 @@ __all__ = [
     "TrainState",
     "Trainer",
     "TrainingDiverged",
+    "algos",
     "evaluate",
     "gae",
     "load",

@@ -10,8 +10,16 @@ Fields fall in two groups (see DESIGN.md, invariant 1):
   coefficients, gamma, lambda, ...). One compiled program serves every value,
   so sweeps ``jax.vmap`` over them without recompiling.
 
-Per-task presets live in :data:`PRESETS`; :func:`preset` builds a config
-from one.
+A third group, :data:`HOST_FIELDS`, never enters the compiled program
+(the budget, evaluation, logging, checkpoints, the run directory).
+
+``algo`` picks the update rule (:mod:`ppo_jax.algos`). Settings whose default
+depends on the algorithm are ``None`` in the class and take the algorithm's
+default when the config is built (each algorithm's ``SETTINGS``); a setting
+that only another algorithm reads must stay unset.
+
+Per-(algorithm, task) presets live in :data:`PRESETS`; :func:`preset` builds a
+config from one.
 """
 
 from __future__ import annotations
@@ -27,24 +35,36 @@ from typing import Any, Literal
 
 Activation = Literal["tanh", "relu", "silu", "elu"]
 Backend = Literal["mjx", "native"]
+Algo = Literal["ppo", "a2c", "trpo"]
 
-#: Fields that become arrays in the train state (see :class:`ppo_jax.algos.ppo.Hyperparams`).
+#: Fields that become arrays in the train state (each algorithm's ``Hyperparams``
+#: holds those it reads); a resumed run takes their new values. (``anneal_lr`` enters
+#: as the traced ``anneal_iterations``.)
 TRACED_FIELDS = (
     "learning_rate",
+    "anneal_lr",
     "gamma",
     "gae_lambda",
+    "reward_scale",
     "clip_eps",
     "vf_coef",
     "ent_coef",
     "max_grad_norm",
     "target_kl",
-    "reward_scale",
+    "rmsprop_alpha",
+    "cg_damping",
+    "line_search_shrink",
 )
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """PPO on a batched task; every field is a command-line flag of ``ppo_jax.train``."""
+
+    # ---- algorithm
+    algo: Algo = "ppo"
+    """Update rule: ``ppo`` (clipped surrogate, minibatch Adam epochs), ``a2c`` (one
+    RMSprop step per rollout) or ``trpo`` (natural-gradient step in a KL trust region)."""
 
     # ---- task
     env: str = "halfcheetah"
@@ -65,12 +85,14 @@ class TrainConfig:
     """Env steps to train for; rounded up to whole compiled chunks."""
     num_envs: int = 256
     """Parallel environments stepped in one batch."""
-    unroll_length: int = 32
-    """Steps per environment in each rollout; batch = num_envs * unroll_length."""
-    num_minibatches: int = 8
-    """Minibatches per epoch; must divide the batch."""
-    update_epochs: int = 4
-    """Passes over each rollout batch."""
+    unroll_length: int | None = None
+    """Steps per environment in each rollout; batch = num_envs * unroll_length (default:
+    ppo 32, a2c 5, trpo 32)."""
+    num_minibatches: int | None = None
+    """Minibatches per epoch; must divide the batch (ppo 8; trpo: of the value function's
+    epochs, 64; a2c takes one step on the whole batch and has none)."""
+    update_epochs: int | None = None
+    """Passes over each rollout batch (ppo 4; trpo: the value function's epochs, 10)."""
     iterations_per_chunk: int = 10
     """Training iterations run by one call of the compiled chunk (host syncs in between)."""
     num_devices: int | None = None
@@ -79,32 +101,47 @@ class TrainConfig:
     exposes one host device per core (see ``ppo_jax/__init__.py``)."""
 
     # ---- optimisation (traced: one compiled program serves every value)
-    learning_rate: float = 3e-4
-    """Adam step size."""
+    learning_rate: float | None = None
+    """Step size of the optimiser: ppo Adam 3e-4, a2c RMSprop 7e-4, trpo the value
+    function's Adam 1e-3 (the policy's step is set by ``target_kl``)."""
     anneal_lr: bool = False
     """Decay the learning rate linearly to zero over ``total_timesteps``."""
     gamma: float = 0.99
     """Discount factor."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
-    clip_eps: float = 0.2
-    """PPO ratio clip range (and value clip range when ``clip_value``)."""
-    clip_value: bool = False
-    """Clip the value update around the rollout's value predictions."""
-    vf_coef: float = 0.5
-    """Weight c1 of the value loss."""
-    ent_coef: float = 0.0
-    """Weight c2 of the entropy bonus."""
-    max_grad_norm: float = 0.5
-    """Global-norm gradient clipping threshold."""
-    target_kl: float | None = None
-    """Stop the iteration's remaining epochs once an epoch's mean approx. KL exceeds this."""
-    normalize_advantages: bool = True
-    """Normalise advantages within each minibatch."""
+    gae_lambda: float | None = None
+    """GAE lambda (ppo 0.95, a2c 1.0, trpo 0.95)."""
+    normalize_advantages: bool | None = None
+    """Normalise advantages (ppo: within each minibatch; a2c, trpo: over the batch);
+    default on, off for a2c."""
     reward_scale: float = 1.0
     """Rewards are multiplied by this before GAE."""
-    adam_eps: float = 1e-5
-    """Adam epsilon."""
+    vf_coef: float | None = None
+    """ppo, a2c: weight c1 of the value loss (0.5)."""
+    ent_coef: float | None = None
+    """ppo, a2c: weight c2 of the entropy bonus (0.0)."""
+    max_grad_norm: float | None = None
+    """ppo, a2c: global-norm gradient clipping threshold (0.5)."""
+    target_kl: float | None = None
+    """ppo: stop the iteration's remaining epochs once an epoch's mean approx. KL exceeds
+    this (default: never); trpo: the KL bound of the policy step (0.01)."""
+    clip_eps: float | None = None
+    """ppo: ratio clip range (and value clip range when ``clip_value``), 0.2."""
+    clip_value: bool | None = None
+    """ppo: clip the value update around the rollout's value predictions (off)."""
+    adam_eps: float | None = None
+    """ppo, trpo: Adam epsilon (1e-5)."""
+    rmsprop_alpha: float | None = None
+    """a2c: RMSprop's smoothing constant (0.99)."""
+    rmsprop_eps: float | None = None
+    """a2c: RMSprop epsilon, added to the root of the mean square (1e-5)."""
+    cg_max_steps: int | None = None
+    """trpo: conjugate-gradient steps toward the natural gradient (15)."""
+    cg_damping: float | None = None
+    """trpo: damping added to the Fisher matrix (0.1)."""
+    line_search_shrink: float | None = None
+    """trpo: factor the step shrinks by at each line-search try (0.8)."""
+    line_search_steps: int | None = None
+    """trpo: line-search tries before the step is rejected (10)."""
 
     # ---- networks
     normalize_observations: bool = True
@@ -139,6 +176,7 @@ class TrainConfig:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
+        _resolve_algorithm_defaults(self)
         if _VALIDATE[0]:
             _validate(self)
 
@@ -150,7 +188,8 @@ class TrainConfig:
 
     @property
     def minibatch_size(self) -> int:
-        return self.batch_size // self.num_minibatches
+        """Transitions per gradient step (the whole batch where there are no minibatches)."""
+        return self.batch_size // (self.num_minibatches or 1)
 
     @property
     def num_chunks(self) -> int:
@@ -166,7 +205,16 @@ class TrainConfig:
         return self.batch_size * self.iterations_per_chunk
 
     def replace(self, **changes: Any) -> TrainConfig:
-        """A copy with ``changes`` applied (and validated)."""
+        """A copy with ``changes`` applied (and validated).
+
+        A change of ``algo`` also moves every setting still at the old algorithm's
+        default to the new algorithm's default (a setting given a value of its own keeps it).
+        """
+        settings = _algorithm_settings()
+        if changes.get("algo", self.algo) != self.algo and self.algo in settings:
+            for name, default in settings[self.algo].items():
+                if name not in changes and getattr(self, name) == default:
+                    changes[name] = None
         return dataclasses.replace(self, **changes)
 
     def to_json(self) -> str:
@@ -189,25 +237,44 @@ class TrainConfig:
         return cls.from_json(Path(path).read_text())
 
 
-#: The fields that shape the compiled program; a resumed run may not change them.
-STATIC_FIELDS = (
-    "env",
-    "backend",
-    "env_kwargs",
-    "episode_length",
-    "num_envs",
-    "unroll_length",
-    "num_minibatches",
-    "update_epochs",
-    "policy_hidden",
-    "value_hidden",
-    "activation",
-    "state_dependent_std",
-    "squash",
-    "normalize_observations",
-    "normalize_advantages",
-    "clip_value",
+#: Host-side fields: they never enter the compiled program's numbers (budget, seed of a
+#: fresh run, chunk length, device count, evaluation, logging, checkpoints).
+HOST_FIELDS = (
+    "total_timesteps",
+    "seed",
+    "iterations_per_chunk",
+    "num_devices",
+    "eval_every",
+    "num_eval_envs",
+    "checkpoint_every",
+    "output_dir",
+    "run_name",
+    "resume",
+    "progress",
 )
+
+#: The fields compiled into the program (every field neither traced nor host-side):
+#: a resumed run may not change them.
+STATIC_FIELDS = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.name not in TRACED_FIELDS and f.name not in HOST_FIELDS
+)
+
+
+def _algorithm_settings() -> dict[str, dict[str, Any]]:
+    """``{algo: {field: default}}``: the settings each algorithm reads whose default is its own."""
+    from ppo_jax import algos
+
+    return {name: algos.get(name).SETTINGS for name in algos.names()}
+
+
+def _resolve_algorithm_defaults(c: TrainConfig) -> None:
+    """Fills the unset (``None``) settings of ``c.algo`` with that algorithm's defaults."""
+    settings = _algorithm_settings().get(c.algo)
+    if settings is None:
+        return  # an unknown algorithm; validation names the known ones
+    for name, default in settings.items():
+        if getattr(c, name) is None:
+            object.__setattr__(c, name, default)
 
 
 _VALIDATE = [True]
@@ -237,21 +304,34 @@ def _validate(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(msg)
 
-    for name in (
-        "num_envs",
-        "unroll_length",
-        "num_minibatches",
-        "update_epochs",
-        "iterations_per_chunk",
-        "num_eval_envs",
-        "total_timesteps",
-    ):
+    settings = _algorithm_settings()
+    need(c.algo in settings, f"algo={c.algo!r} is not an algorithm; available: {', '.join(settings)}")
+    own = settings[c.algo]
+    for name in sorted({k for s in settings.values() for k in s} - set(own)):
+        if getattr(c, name) is not None:
+            users = [a for a, s in settings.items() if name in s]
+            raise ValueError(
+                f"{name}={getattr(c, name)!r} is a setting of {' and '.join(users)}, not of algo={c.algo!r}; "
+                f"drop it, or use --algo {users[0]}"
+            )
+    for name in ("num_envs", "unroll_length", "iterations_per_chunk", "num_eval_envs", "total_timesteps"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
+    for name in ("num_minibatches", "update_epochs", "cg_max_steps", "line_search_steps"):
+        value = getattr(c, name)
+        if name in own:
+            need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
     need(
         c.num_devices is None or (isinstance(c.num_devices, int) and c.num_devices >= 1),
         f"num_devices={c.num_devices!r} must be a positive integer or None (every local device)",
     )
+    if c.num_minibatches is not None and c.batch_size % c.num_minibatches:
+        good_envs = max(c.num_minibatches, round(c.num_envs / c.num_minibatches) * c.num_minibatches)
+        raise ValueError(
+            f"batch num_envs*unroll_length={c.num_envs}*{c.unroll_length}={c.batch_size} is not divisible by "
+            f"num_minibatches={c.num_minibatches}; try num_minibatches={_divisor_near(c.batch_size, c.num_minibatches)} "
+            f"or num_envs={good_envs}"
+        )
     if c.num_devices is not None and (c.num_envs % c.num_devices or c.minibatch_size % c.num_devices):
         raise ValueError(
             f"num_devices={c.num_devices} must divide num_envs={c.num_envs} and the minibatch size "
@@ -260,23 +340,26 @@ def _validate(c: TrainConfig) -> None:
     for name in ("eval_every", "checkpoint_every"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
-    if c.batch_size % c.num_minibatches:
-        good_envs = max(c.num_minibatches, round(c.num_envs / c.num_minibatches) * c.num_minibatches)
-        raise ValueError(
-            f"batch num_envs*unroll_length={c.num_envs}*{c.unroll_length}={c.batch_size} is not divisible by "
-            f"num_minibatches={c.num_minibatches}; try num_minibatches={_divisor_near(c.batch_size, c.num_minibatches)} "
-            f"or num_envs={good_envs}"
-        )
     need(c.learning_rate > 0, f"learning_rate={c.learning_rate} must be > 0, e.g. 3e-4")
     need(0.0 <= c.gamma <= 1.0, f"gamma={c.gamma} must be in [0, 1], e.g. 0.99")
     need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda={c.gae_lambda} must be in [0, 1], e.g. 0.95")
-    need(c.clip_eps > 0, f"clip_eps={c.clip_eps} must be > 0, e.g. 0.2")
-    need(c.vf_coef >= 0, f"vf_coef={c.vf_coef} must be >= 0, e.g. 0.5")
-    need(c.ent_coef >= 0, f"ent_coef={c.ent_coef} must be >= 0, e.g. 0.0")
-    need(c.max_grad_norm > 0, f"max_grad_norm={c.max_grad_norm} must be > 0, e.g. 0.5")
-    need(c.target_kl is None or c.target_kl > 0, f"target_kl={c.target_kl} must be > 0 (e.g. 0.02) or None")
+    for name, example in {"clip_eps": 0.2, "max_grad_norm": 0.5, "adam_eps": 1e-5, "rmsprop_eps": 1e-5}.items():
+        if name in own:
+            need(getattr(c, name) > 0, f"{name}={getattr(c, name)} must be > 0, e.g. {example}")
+    for name in ("vf_coef", "ent_coef", "cg_damping"):
+        if name in own:
+            need(getattr(c, name) >= 0, f"{name}={getattr(c, name)} must be >= 0, e.g. {own[name]}")
+    for name in ("rmsprop_alpha", "line_search_shrink"):
+        if name in own:
+            need(0 < getattr(c, name) < 1, f"{name}={getattr(c, name)} must be in (0, 1), e.g. {own[name]}")
+    if c.algo == "trpo":
+        need(
+            c.target_kl is not None and c.target_kl > 0,
+            f"target_kl={c.target_kl} is TRPO's KL bound and must be > 0, e.g. 0.01",
+        )
+    else:
+        need(c.target_kl is None or c.target_kl > 0, f"target_kl={c.target_kl} must be > 0 (e.g. 0.02) or None")
     need(c.reward_scale > 0, f"reward_scale={c.reward_scale} must be > 0, e.g. 1.0")
-    need(c.adam_eps > 0, f"adam_eps={c.adam_eps} must be > 0, e.g. 1e-5")
     for name in ("policy_hidden", "value_hidden"):
         sizes = getattr(c, name)
         need(
@@ -286,7 +369,8 @@ def _validate(c: TrainConfig) -> None:
     need(c.episode_length is None or c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1 or None")
     need(
         c.minibatch_size >= 2 or not c.normalize_advantages,
-        f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}",
+        f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}"
+        " or set normalize_advantages=False",
     )
     # The registry lists the tasks; import lazily so config stays cheap.
     import envs
@@ -305,8 +389,8 @@ def _validate(c: TrainConfig) -> None:
     )
 
 
-#: Per-task hyperparameters that train well on a 2-core CPU (see README, Results).
-PRESETS: dict[str, dict[str, Any]] = {
+#: PPO's per-task settings that train well on a 2-core CPU (see README, Results).
+_PPO_PRESETS: dict[str, dict[str, Any]] = {
     "pointmass": dict(
         total_timesteps=200_000,
         num_envs=64,
@@ -373,6 +457,36 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def preset(env: str, **overrides: Any) -> TrainConfig:
-    """The preset config of task ``env`` with ``overrides`` applied."""
-    return TrainConfig(env=env, **{**PRESETS.get(env, {}), **overrides})
+# A2C and TRPO: Stable-Baselines3's settings (the algorithms' defaults, 64x64 networks)
+# on a vectorised batch: A2C's 5 steps per env on 8 envs (one update per 40 env steps,
+# SB3 one per 5), TRPO's 2048-step rollout as 64 envs x 32 steps, its value function
+# fitted in minibatches of 128; 1M env steps, the budget of the published tables.
+_SB3_BUDGET = dict(total_timesteps=1_000_000, eval_every=10, num_eval_envs=16)
+_A2C = dict(num_envs=8, unroll_length=5, iterations_per_chunk=250, **_SB3_BUDGET)
+_TRPO = dict(
+    num_envs=64, unroll_length=32, num_minibatches=16, update_epochs=10, iterations_per_chunk=10, **_SB3_BUDGET
+)
+_SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
+_TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
+
+#: Settings per algorithm and task: ``PRESETS[algo][env]`` (see :func:`preset`).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "ppo": _PPO_PRESETS,
+    "a2c": {
+        "pointmass": dict(num_envs=16, unroll_length=5, iterations_per_chunk=250, learning_rate=3e-3, **_SMALL_TASK),
+        **{env: {**_A2C, **_TASK_EXTRAS.get(env, {})} for env in _PPO_PRESETS if env != "pointmass"},
+    },
+    "trpo": {
+        "pointmass": dict(num_envs=64, unroll_length=32, num_minibatches=16, update_epochs=10, **_SMALL_TASK),
+        **{env: {**_TRPO, **_TASK_EXTRAS.get(env, {})} for env in _PPO_PRESETS if env != "pointmass"},
+    },
+}
+
+
+def preset(env: str, algo: str = "ppo", **overrides: Any) -> TrainConfig:
+    """The preset config of ``algo`` on task ``env`` with ``overrides`` applied.
+
+    A task without a preset gets the algorithm's defaults; an unknown algorithm is
+    refused by the config's validation.
+    """
+    return TrainConfig(env=env, algo=algo, **{**PRESETS.get(algo, {}).get(env, {}), **overrides})

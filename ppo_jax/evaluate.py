@@ -23,7 +23,7 @@ import tyro
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax._modules import make_callable
 
-Backend = Literal["gymnasium", "mjx", "native"]
+Scorer = Literal["gymnasium", "mjx", "native"]  # where a policy is scored
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +100,7 @@ def play_gymnasium(
     return np.array(returns), np.array(lengths)
 
 
-def evaluate(run: str | Path | Any, episodes: int = 10, backend: Backend = "gymnasium", seed: int = 0) -> EvalReport:
+def evaluate(run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymnasium", seed: int = 0) -> EvalReport:
     """Scores a run (a run directory or a :class:`~ppo_jax.runner.TrainResult`).
 
     Raises ``ValueError`` for an unknown backend, a non-positive episode count,
@@ -151,7 +151,7 @@ class EvalArgs:
     """Run directory made by ppo_jax.train."""
     episodes: int = 10
     """Number of episodes."""
-    backend: Backend = "gymnasium"
+    backend: Scorer = "gymnasium"
     """``gymnasium``: Gymnasium itself (MuJoCo C); ``mjx`` / ``native``: our task on that physics backend."""
     seed: int = 0
     """Seed of the first episode's reset (episode i uses seed + i)."""

@@ -42,7 +42,7 @@ def make_evaluator(
     normalize_observations: bool,
     episode_length: int | None = None,
 ) -> Callable[[Any, RunningStats, jax.Array], EvalResult]:
-    """``evaluate(policy_params, obs_stats, key) -> EvalResult``: one full episode in each of ``num_episodes`` envs.
+    """``play(policy_params, obs_stats, key) -> EvalResult``: one full episode in each of ``num_episodes`` envs.
 
     Each episode ends at its first termination or at the time limit; steps after
     that are not counted.
@@ -51,7 +51,7 @@ def make_evaluator(
     policy = make_policy(networks, normalize_observations)
     horizon = env.max_steps
 
-    def evaluate(policy_params: Any, stats: RunningStats, key: jax.Array) -> EvalResult:
+    def play(policy_params: Any, stats: RunningStats, key: jax.Array) -> EvalResult:
         def step(carry, _):
             state, alive, ret, length = carry
             state = env.step(state, policy(policy_params, stats, state.obs))
@@ -65,4 +65,4 @@ def make_evaluator(
         (_, _, ret, length), _ = jax.lax.scan(step, init, None, length=horizon)
         return EvalResult(ret, length)
 
-    return evaluate
+    return play

@@ -81,3 +81,31 @@ def ppo_loss(
     total = pg_loss + vf_coef * v_loss - ent_coef * ent
     metrics = {**metrics, "policy_loss": pg_loss, "value_loss": v_loss, "entropy": ent, "loss": total}
     return total, metrics
+
+
+def a2c_loss(
+    log_prob: jax.Array,
+    advantages: jax.Array,
+    values: jax.Array,
+    returns: jax.Array,
+    entropy: jax.Array,
+    vf_coef: float | jax.Array,
+    ent_coef: float | jax.Array,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """A2C's loss as Stable-Baselines3 writes it:
+    ``-mean(A log pi(a|s)) + c1 mean((R - V)^2) - c2 mean(H)``.
+
+    The value term is the plain mean squared error (no one-half, unlike
+    :func:`value_loss`); ``advantages`` are used as given.
+    """
+    pg_loss = -jnp.mean(advantages * log_prob)
+    v_loss = jnp.mean(jnp.square(returns - values))
+    ent = jnp.mean(entropy)
+    total = pg_loss + vf_coef * v_loss - ent_coef * ent
+    return total, {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": ent, "loss": total}
+
+
+def gaussian_kl(mean_p: jax.Array, log_std_p: jax.Array, mean_q: jax.Array, log_std_q: jax.Array) -> jax.Array:
+    """``KL(p || q)`` of two diagonal Gaussians, summed over the last axis."""
+    var_p, var_q = jnp.exp(2.0 * log_std_p), jnp.exp(2.0 * log_std_q)
+    return jnp.sum(log_std_q - log_std_p + (var_p + jnp.square(mean_p - mean_q)) / (2.0 * var_q) - 0.5, axis=-1)

@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppo_jax.algos.ppo import Hyperparams, Trainer, TrainState, make_train
 from ppo_jax.checkpoint import Checkpointer, CheckpointError
-from ppo_jax.config import STATIC_FIELDS, TrainConfig
+from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.evaluation import make_evaluator, make_policy
+from ppo_jax.trainer import Trainer, TrainState, make_train
 
 ProgressFn = Callable[[int, Mapping[str, float]], None]
 
@@ -36,7 +36,7 @@ class TrainResult:
 
     Attributes:
       config: the run's configuration.
-      state: the final :class:`~ppo_jax.algos.ppo.TrainState`.
+      state: the final :class:`~ppo_jax.trainer.TrainState`.
       metrics: per-iteration metrics, each ``float64[num_iterations]``, plus
         ``iteration`` and ``env_steps``.
       evals: evaluations: ``env_steps``, ``return`` (mean), ``return_std``, ``length``.
@@ -81,6 +81,15 @@ def _new_run_dir(cfg: TrainConfig) -> Path:
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     return run_dir
+
+
+def traced_changes(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
+    """The traced settings a resume changes (they take effect; nothing recompiles for them)."""
+    return [
+        f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
+        for k in TRACED_FIELDS
+        if getattr(saved, k) != getattr(cfg, k)
+    ]
 
 
 def check_resumable(saved: TrainConfig, cfg: TrainConfig) -> None:
@@ -145,9 +154,12 @@ def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
 
 # --------------------------------------------------------------------------- the loop
 
+EVAL_COLUMNS = ("eval/return", "eval/return_std", "eval/length")
+
 
 def _finite_check(metrics: Mapping[str, np.ndarray], first_iteration: int) -> str | None:
-    for k in ("train/loss", "train/grad_norm", "train/param_norm"):
+    """The first ``train/`` metric (losses, norms, the algorithm's statistics) that is not finite."""
+    for k in sorted(k for k in metrics if k.startswith("train/")):
         bad = ~np.isfinite(metrics[k])
         if bad.any():
             return f"{k} became non-finite at iteration {first_iteration + int(np.argmax(bad)) + 1}"
@@ -162,6 +174,100 @@ def _evals_from_metrics(metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]
     return out
 
 
+def _open_run_dir(cfg: TrainConfig) -> tuple[Path | None, bool]:
+    """``(run directory or None, whether it is a resume)``; refuses a resume that cannot work."""
+    if not cfg.resume:
+        return (_new_run_dir(cfg) if cfg.output_dir is not None else None), False
+    resume_dir = Path(cfg.resume)
+    if not (resume_dir / "config.json").exists():
+        raise FileNotFoundError(
+            f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train"
+        )
+    check_resumable(TrainConfig.load(resume_dir / "config.json"), cfg)
+    return resume_dir, True
+
+
+def _restore(trainer: Trainer, checkpointer: Checkpointer) -> TrainState:
+    """The latest checkpoint, with the config's traced settings (their new values apply)."""
+    state = checkpointer.restore(trainer.state_shape)
+    return state.replace(hparams=type(state.hparams).from_config(trainer.config))
+
+
+class _Evaluator:
+    """The compiled evaluator of the deterministic policy; a fresh key each call."""
+
+    def __init__(self, trainer: Trainer, state: TrainState, key: jax.Array):
+        cfg = trainer.config
+        play = make_evaluator(
+            trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length
+        )
+        self._compiled = jax.jit(play).lower(state.params["policy"], state.obs_stats, key).compile()
+        self._key = key
+
+    def __call__(self, state: TrainState) -> dict[str, float]:
+        self._key, k = jax.random.split(self._key)
+        res = jax.device_get(self._compiled(state.params["policy"], state.obs_stats, k))
+        return {
+            "eval/return": float(np.mean(res.returns)),
+            "eval/return_std": float(np.std(res.returns)),
+            "eval/length": float(np.mean(res.lengths)),
+        }
+
+
+class _History:
+    """Every row logged in this process (for a run without a directory) and the run's logs."""
+
+    def __init__(self, columns: list[str], logger: _MetricsLog | None):
+        self.columns, self.logger = columns, logger
+        self.values: dict[str, list[float]] = {k: [] for k in columns}
+
+    def record(self, row: Mapping[str, Any]) -> None:
+        for k in self.columns:
+            self.values[k].append(float(row.get(k, math.nan)))
+        if self.logger is not None:
+            self.logger.write(row)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.values.items()}
+
+
+def _chunk_rows(
+    metrics: Mapping[str, np.ndarray], first_iteration: int, cfg: TrainConfig, wall: float, ev: Mapping[str, float]
+) -> list[dict[str, Any]]:
+    """One row per iteration of a chunk; the evaluation (if any) on the last."""
+    n = cfg.iterations_per_chunk
+    rows = []
+    for i in range(n):
+        it = first_iteration + i + 1
+        row: dict[str, Any] = {"iteration": it, "env_steps": it * cfg.batch_size, "wall_s": wall}
+        row.update({k: float(v[i]) for k, v in metrics.items()})
+        if row["episode/count"] == 0:  # no episode ended in this iteration
+            row["episode/return"] = row["episode/length"] = math.nan
+        row.update(ev if i == n - 1 else dict.fromkeys(EVAL_COLUMNS, math.nan))
+        rows.append(row)
+    return rows
+
+
+def _diverged(problem: str, checkpointer: Checkpointer | None, last_saved: int) -> TrainingDiverged:
+    saved = (
+        f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact"
+        if checkpointer and last_saved >= 0
+        else "nothing was saved"
+    )
+    return TrainingDiverged(
+        f"training stopped: {problem}; {saved}. "
+        "Try a lower --learning-rate, a lower --max-grad-norm (or --target-kl for trpo), or --reward-scale below 1."
+    )
+
+
+def _progress_bar(cfg: TrainConfig, chunks: int) -> Any:
+    if not cfg.progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=chunks * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env)
+
+
 def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
     """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
 
@@ -169,30 +275,21 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     with the chunk's last iteration's metrics (``train/``, ``episode/``,
     ``env/`` prefixes) and, when one ran, the evaluation (``eval/``).
     """
-    resume_dir = Path(cfg.resume) if cfg.resume else None
-    if resume_dir is not None:
-        if not (resume_dir / "config.json").exists():
-            raise FileNotFoundError(
-                f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train"
-            )
-        check_resumable(TrainConfig.load(resume_dir / "config.json"), cfg)
-        run_dir: Path | None = resume_dir
-    else:
-        run_dir = _new_run_dir(cfg) if cfg.output_dir is not None else None
-
+    run_dir, resuming = _open_run_dir(cfg)
     trainer = make_train(cfg)
     checkpointer = Checkpointer(run_dir / "checkpoints") if run_dir is not None else None
 
+    # ---- the starting state
     t_setup = time.perf_counter()
-    key = jax.random.PRNGKey(cfg.seed)
-    init_key, eval_key = jax.random.split(key)
-    if resume_dir is not None:
+    init_key, eval_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    if resuming:
         assert checkpointer is not None
-        template = jax.eval_shape(trainer.init, init_key)
-        state = checkpointer.restore(template)
-        state = state.replace(hparams=Hyperparams.from_config(cfg))  # new values of traced settings apply
+        state = _restore(trainer, checkpointer)
+        it = int(state.iteration)
+        changed = traced_changes(TrainConfig.load(run_dir / "config.json"), cfg)
         log(
-            f"resumed {resume_dir} at iteration {int(state.iteration)} ({int(state.iteration) * cfg.batch_size:,} env steps)"
+            f"resumed {run_dir} at iteration {it} ({it * cfg.batch_size:,} env steps)"
+            + (f"; new values: {', '.join(changed)}" if changed else "")
         )
     else:
         state = jax.jit(trainer.init)(init_key)
@@ -200,74 +297,44 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     if run_dir is not None:
         (run_dir / "config.json").write_text(cfg.to_json())
 
+    # ---- compile the chunk and the evaluator
     t0 = time.perf_counter()
     chunk = trainer.compile_chunk(state)
     compile_s = time.perf_counter() - t0
-    evaluator = make_evaluator(
-        trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length
-    )
     t0 = time.perf_counter()
-    evaluate = jax.jit(evaluator).lower(state.params["policy"], state.obs_stats, eval_key).compile()
-    eval_compile_s = time.perf_counter() - t0
+    evaluator = _Evaluator(trainer, state, eval_key)
     log(
-        f"{cfg.env}: compiled the training chunk in {compile_s:.1f}s and the evaluator in {eval_compile_s:.1f}s "
-        f"({cfg.num_envs} envs x {cfg.unroll_length} steps, {cfg.iterations_per_chunk} iterations per chunk"
+        f"{cfg.env} ({cfg.algo}): compiled the training chunk in {compile_s:.1f}s and the evaluator in "
+        f"{time.perf_counter() - t0:.1f}s ({cfg.num_envs} envs x {cfg.unroll_length} steps, "
+        f"{cfg.iterations_per_chunk} iterations per chunk"
         f"{f', on {len(trainer.devices)} devices' if len(trainer.devices) > 1 else ''})"
     )
 
+    # ---- logs
     start_iteration = int(state.iteration)
-    columns = [
-        "iteration",
-        "env_steps",
-        "wall_s",
-        *trainer.metric_names,
-        "eval/return",
-        "eval/return_std",
-        "eval/length",
-    ]
-    logger = _MetricsLog(run_dir, columns, start_iteration if resume_dir else None) if run_dir is not None else None
-    history: dict[str, list[float]] = {k: [] for k in columns}
+    metric_names = sorted(chunk.out_info[1])
+    columns = ["iteration", "env_steps", "wall_s", *metric_names, *EVAL_COLUMNS]
+    logger = _MetricsLog(run_dir, columns, start_iteration if resuming else None) if run_dir is not None else None
+    history = _History(columns, logger)
+    remaining = max(0, math.ceil((cfg.num_iterations - start_iteration) / cfg.iterations_per_chunk))
+    evals = [evaluator(state)] if remaining else []
+    if evals:
+        log(f"evaluation at {start_iteration * cfg.batch_size:,} env steps: return {evals[0]['eval/return']:.2f}")
+        if not resuming:  # the starting point, as a row of its own
+            history.record(
+                {"iteration": start_iteration, "env_steps": start_iteration * cfg.batch_size, "wall_s": 0.0, **evals[0]}
+            )
 
-    def do_eval(st: TrainState) -> dict[str, float]:
-        nonlocal eval_key
-        eval_key, k = jax.random.split(eval_key)
-        res = jax.device_get(evaluate(st.params["policy"], st.obs_stats, k))
-        return {
-            "eval/return": float(np.mean(res.returns)),
-            "eval/return_std": float(np.std(res.returns)),
-            "eval/length": float(np.mean(res.lengths)),
-        }
+    # ---- the loop: a chunk, its checks, its evaluation, its rows, a checkpoint when due
+    bar = _progress_bar(cfg, remaining)
+    wall0 = time.perf_counter()
+    last_saved = start_iteration if resuming else -1
+    last_episode_return = math.nan
 
     def save(st: TrainState) -> None:
         if checkpointer is not None:
             checkpointer.save(int(st.iteration), st)
 
-    remaining = max(0, math.ceil((cfg.num_iterations - start_iteration) / cfg.iterations_per_chunk))
-    first_eval = do_eval(state) if remaining else {}
-    if first_eval:
-        log(f"evaluation at {start_iteration * cfg.batch_size:,} env steps: return {first_eval['eval/return']:.2f}")
-    evals_done = [first_eval] if first_eval else []
-
-    def record(row: dict[str, Any]) -> None:
-        for k in columns:
-            history[k].append(float(row.get(k, math.nan)))
-        if logger is not None:
-            logger.write(row)
-
-    if first_eval and resume_dir is None:  # the starting point, as a row of its own
-        record(
-            {"iteration": start_iteration, "env_steps": start_iteration * cfg.batch_size, "wall_s": 0.0, **first_eval}
-        )
-    bar = None
-    if cfg.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(
-            total=remaining * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env
-        )
-    wall0 = time.perf_counter()
-    last_saved = start_iteration if resume_dir else -1
-    last_episode_return = math.nan
     try:
         for c in range(remaining):
             it0 = int(state.iteration)
@@ -275,34 +342,14 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             metrics = jax.device_get(metrics)
             problem = _finite_check(metrics, it0)
             if problem:
-                saved = (
-                    f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact"
-                    if checkpointer and last_saved >= 0
-                    else "nothing was saved"
-                )
-                raise TrainingDiverged(
-                    f"training stopped: {problem}; {saved}. Try a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1."
-                )
+                raise _diverged(problem, checkpointer, last_saved)
             is_last = c == remaining - 1
-            ev = do_eval(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
+            ev = evaluator(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
             if ev:
-                evals_done.append(ev)
+                evals.append(ev)
             wall = time.perf_counter() - wall0
-            n = cfg.iterations_per_chunk
-            for i in range(n):
-                row: dict[str, Any] = {
-                    "iteration": it0 + i + 1,
-                    "env_steps": (it0 + i + 1) * cfg.batch_size,
-                    "wall_s": wall,
-                }
-                row.update({k: float(v[i]) for k, v in metrics.items()})
-                if row["episode/count"] == 0:  # no episode ended in this iteration
-                    for k in ("episode/return", "episode/length"):
-                        row[k] = math.nan
-                row.update(
-                    ev if i == n - 1 else {k: math.nan for k in ("eval/return", "eval/return_std", "eval/length")}
-                )
-                record(row)
+            for row in _chunk_rows(metrics, it0, cfg, wall, ev):
+                history.record(row)
             if logger is not None:
                 logger.flush()
             finished = np.asarray(metrics["episode/count"]) > 0
@@ -326,8 +373,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
                     post["eval"] = f"{ev['eval/return']:.1f}"
                 bar.set_postfix(post, refresh=False)
             if progress_fn is not None:
-                last = {k: float(v[-1]) for k, v in metrics.items()}
-                progress_fn(iteration * cfg.batch_size, {**last, **ev})
+                progress_fn(iteration * cfg.batch_size, {**{k: float(v[-1]) for k, v in metrics.items()}, **ev})
         save(state)
     except KeyboardInterrupt:
         jax.block_until_ready(state)
@@ -345,10 +391,10 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
 
     wall = time.perf_counter() - wall0
     steps = (int(state.iteration) - start_iteration) * cfg.batch_size
-    metrics_out = read_metrics(run_dir) if run_dir is not None else {k: np.asarray(v) for k, v in history.items()}
-    if evals_done and len(evals_done) > 1:
+    metrics_out = read_metrics(run_dir) if run_dir is not None else history.arrays()
+    if len(evals) > 1:
         log(
-            f"first evaluation return {evals_done[0]['eval/return']:.2f} -> last {evals_done[-1]['eval/return']:.2f} "
+            f"first evaluation return {evals[0]['eval/return']:.2f} -> last {evals[-1]['eval/return']:.2f} "
             f"({steps:,} env steps in {wall:.0f}s, {steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)"
         )
     return TrainResult(
@@ -363,10 +409,9 @@ def load(run_dir: str | Path) -> TrainResult:
         raise FileNotFoundError(f"{run_dir} is not a run directory (config.json is missing)")
     cfg = TrainConfig.load(run_dir / "config.json")
     trainer = make_train(cfg)
-    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(cfg.seed))
     checkpointer = Checkpointer(run_dir / "checkpoints")
     try:
-        state = checkpointer.restore(template)
+        state = checkpointer.restore(trainer.state_shape)
     finally:
         checkpointer.close()
     metrics = read_metrics(run_dir) if (run_dir / "metrics.csv").exists() else {}

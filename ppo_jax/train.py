@@ -1,6 +1,7 @@
 """Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...]``.
 
-Defaults come from the task's preset (``ppo_jax.config.PRESETS``), or, with
+Defaults come from the preset of the algorithm (``--algo``, default ppo) on the
+task (``ppo_jax.config.PRESETS``), or, with
 ``--resume RUN_DIR``, from that run's saved ``config.json``; flags override
 them. Run with ``--help`` for every flag.
 """
@@ -51,11 +52,16 @@ def parse(argv: Sequence[str]):
                 f"--resume {resume}: no run there ({cfg_path} is missing); pass a run directory made by ppo_jax.train"
             )
         base = TrainConfig.load(cfg_path)
-        env = _flag_value(argv, "--env")
-        if env and env != base.env:
-            raise ValueError(f"--env {env} differs from the resumed run's task {base.env!r}; drop --env to continue it")
+        for flag, saved in (("--env", base.env), ("--algo", base.algo)):
+            given = _flag_value(argv, flag)
+            if given and given != saved:
+                raise ValueError(
+                    f"{flag} {given} differs from the resumed run's {flag[2:]} {saved!r}; drop {flag} to continue it"
+                )
     else:
-        base = preset(_flag_value(argv, "--env") or TrainConfig.env)
+        base = preset(
+            _flag_value(argv, "--env") or TrainConfig.env, algo=_flag_value(argv, "--algo") or TrainConfig.algo
+        )
     with deferred_validation():
         cfg = tyro.cli(
             TrainConfig, default=base, args=list(argv), description=__doc__, config=(tyro.conf.FlagConversionOff,)

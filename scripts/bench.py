@@ -38,8 +38,8 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   full PPO iterations: rollout, GAE, ``update_epochs`` x ``num_minibatches``
   Adam steps, statistics), ``--iterations`` timed chunk calls of
   ``cfg.steps_per_chunk`` env steps each. ``trainer_compile_s`` is the time of
-  ``make_train`` (``trainer_build_s``: it traces the chunk once, for its metric
-  names, and the compile reuses that trace) plus the lower+compile time of the
+  ``make_train`` (``trainer_build_s``: the task, the networks and a trace of
+  ``init`` for the state's shapes) plus the trace+lower+compile time of the
   jitted chunk, so that tracing counts, as it does in Brax's number;
   ``trainer_trace_s``, ``trainer_lower_s`` and ``trainer_xla_compile_s`` split the
   second part into its stages.
@@ -113,10 +113,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs
-from ppo_jax.algos.ppo import AXIS, Trainer, TrainState, make_train, resolve_devices
 from ppo_jax.config import TrainConfig
 from ppo_jax.networks import ACTIVATIONS
 from ppo_jax.rollout import make_rollout
+from ppo_jax.trainer import AXIS, Trainer, TrainState, make_train, resolve_devices
 
 Row = dict[str, Any]
 Compiled = jax.stages.Compiled

@@ -41,10 +41,10 @@ def child(env: str, num_envs: list[int], chunks: int, devices: int, threads: int
 
     import jax
 
-    from ppo_jax.algos import ppo
+    from ppo_jax import trainer as trainer_module
 
     if devices > 1:  # the layout the trainer refuses: split the batch over the host devices
-        ppo.resolve_devices = lambda cfg: tuple(jax.local_devices()[:devices])
+        trainer_module.resolve_devices = lambda cfg: tuple(jax.local_devices()[:devices])
     for n in num_envs:
         kwargs = {} if threads is None else {"threads": threads}
         cfg = ppo_jax.preset(env, backend="native", num_envs=n, output_dir=None, progress=False, env_kwargs=kwargs)

@@ -67,6 +67,15 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
         ),
         (["--resume", "/nonexistent/run"], "no run there"),
         (["--env", "pointmass", "--gamma", "2"], r"gamma=2.0 must be in \[0, 1\]"),
+        (["--env", "pointmass", "--algo", "sarsa"], "algo='sarsa' is not an algorithm; available: ppo, a2c, trpo"),
+        (
+            ["--env", "pointmass", "--algo", "a2c", "--clip-eps", "0.1"],
+            "clip_eps=0.1 is a setting of ppo, not of algo='a2c'",
+        ),
+        (
+            ["--env", "pointmass", "--algo", "trpo", "--target-kl", "0"],
+            "target_kl=0.0 is TRPO's KL bound and must be > 0",
+        ),
     ],
 )
 def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, subprocess_env):
@@ -82,3 +91,24 @@ def test_existing_run_directory_is_not_overwritten(tmp_path, subprocess_env):
     out = cli([*TINY, "--total-timesteps", "64", "--output-dir", str(tmp_path), "--run-name", "taken"], subprocess_env)
     assert out.returncode == 2 and "--resume" in out.stderr and "Traceback" not in out.stderr
     assert (tmp_path / "taken" / "metrics.csv").read_text() == "precious"
+
+
+def test_trpo_from_the_command_line_takes_its_preset_and_resumes(tmp_path, subprocess_env):
+    args = ["--env", "pointmass", "--algo", "trpo", "--num-envs", "8", "--iterations-per-chunk", "2"]
+    args += ["--num-eval-envs", "4", "--progress", "False", "--output-dir", str(tmp_path), "--run-name", "t"]
+    out = cli([*args, "--total-timesteps", "256"], subprocess_env)
+    assert out.returncode == 0, out.stderr
+    cfg = json.loads((tmp_path / "t" / "config.json").read_text())
+    # TRPO's preset (32 steps per env, 10 value epochs), with our flags on top.
+    assert (cfg["algo"], cfg["num_envs"], cfg["unroll_length"], cfg["update_epochs"]) == ("trpo", 8, 32, 10)
+    assert cfg["clip_eps"] is None and cfg["target_kl"] == 0.01
+    m = read_metrics(tmp_path / "t")
+    assert np.all(m["train/kl"][1:] <= 0.01) and "train/line_search_accepted" in m
+    out = cli(["--resume", str(tmp_path / "t"), "--total-timesteps", "1024", "--target-kl", "0.005"], subprocess_env)
+    assert out.returncode == 0, out.stderr
+    assert "new values: target_kl 0.01 -> 0.005" in out.stdout
+    m = read_metrics(tmp_path / "t")
+    np.testing.assert_array_equal(m["iteration"], np.arange(0, 5))
+    assert np.all(m["train/kl"][3:] <= 0.005)
+    out = cli(["--resume", str(tmp_path / "t"), "--algo", "ppo"], subprocess_env)
+    assert out.returncode == 2 and "--algo ppo differs from the resumed run's algo 'trpo'" in out.stderr

@@ -50,6 +50,59 @@ def test_json_round_trip_and_derived_sizes():
 
 
 def test_every_preset_is_valid():
-    for name in PRESETS:
-        cfg = preset(name)
-        assert cfg.env == name and cfg.batch_size % cfg.num_minibatches == 0
+    for algo, tasks in PRESETS.items():
+        for name in tasks:
+            cfg = preset(name, algo=algo)
+            assert cfg.env == name and cfg.algo == algo and cfg.batch_size % (cfg.num_minibatches or 1) == 0
+
+
+@pytest.mark.parametrize(
+    "kwargs,pattern",
+    [
+        ({"algo": "sarsa"}, "algo='sarsa' is not an algorithm; available: ppo, a2c, trpo"),
+        (
+            {"algo": "a2c", "clip_eps": 0.1},
+            r"clip_eps=0.1 is a setting of ppo, not of algo='a2c'; drop it, or use --algo ppo",
+        ),
+        ({"algo": "a2c", "num_minibatches": 4}, "num_minibatches=4 is a setting of ppo and trpo, not of algo='a2c'"),
+        ({"algo": "ppo", "cg_max_steps": 10}, "cg_max_steps=10 is a setting of trpo"),
+        ({"algo": "trpo", "rmsprop_alpha": 0.9}, "rmsprop_alpha=0.9 is a setting of a2c"),
+        ({"algo": "trpo", "target_kl": 0.0}, "target_kl=0.0 is TRPO's KL bound and must be > 0, e.g. 0.01"),
+        ({"algo": "trpo", "target_kl": -1.0}, "target_kl=-1.0 is TRPO's KL bound and must be > 0"),
+        ({"algo": "trpo", "cg_max_steps": 0}, "cg_max_steps=0 must be a positive integer"),
+        ({"algo": "trpo", "line_search_shrink": 1.0}, r"line_search_shrink=1.0 must be in \(0, 1\)"),
+        ({"algo": "trpo", "cg_damping": -0.1}, "cg_damping=-0.1 must be >= 0"),
+        ({"algo": "a2c", "rmsprop_alpha": 1.5}, r"rmsprop_alpha=1.5 must be in \(0, 1\)"),
+    ],
+)
+def test_algorithm_settings_are_checked_before_compiling(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        TrainConfig(env="pointmass", **kwargs)
+
+
+def test_algorithm_defaults_follow_the_algorithm():
+    ppo, a2c, trpo = (TrainConfig(env="pointmass", algo=a) for a in ("ppo", "a2c", "trpo"))
+    assert (ppo.learning_rate, ppo.unroll_length, ppo.clip_eps, ppo.cg_max_steps) == (3e-4, 32, 0.2, None)
+    assert (a2c.learning_rate, a2c.unroll_length, a2c.gae_lambda, a2c.normalize_advantages) == (7e-4, 5, 1.0, False)
+    assert a2c.num_minibatches is None and a2c.minibatch_size == a2c.batch_size
+    assert (trpo.target_kl, trpo.cg_max_steps, trpo.cg_damping, trpo.learning_rate) == (0.01, 15, 0.1, 1e-3)
+    # Switching algorithm moves the defaults along and keeps a value of the user's own.
+    assert ppo.replace(algo="trpo") == trpo
+    assert ppo.replace(gamma=0.9).replace(algo="a2c").gamma == 0.9
+    custom = TrainConfig(env="pointmass", learning_rate=1e-2).replace(algo="a2c")
+    assert custom.learning_rate == 1e-2 and custom.unroll_length == 5
+    assert TrainConfig.from_json(trpo.to_json()) == trpo
+
+
+def test_every_field_is_traced_static_or_host_side():
+    from ppo_jax import algos
+    from ppo_jax.config import HOST_FIELDS, STATIC_FIELDS, TRACED_FIELDS
+
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    groups = [set(TRACED_FIELDS), set(STATIC_FIELDS), set(HOST_FIELDS)]
+    assert sorted(names) == sorted(n for g in groups for n in g)  # each exactly once
+    fields_of = lambda cls: {"anneal_lr" if f.name == "anneal_iterations" else f.name for f in dataclasses.fields(cls)}
+    traced = set().union(*(fields_of(algos.get(a).Hyperparams) for a in algos.names()))
+    assert traced == set(TRACED_FIELDS)  # what the algorithms trace, and nothing else
+    for a in algos.names():
+        assert set(algos.get(a).SETTINGS) <= set(names)

@@ -240,12 +240,12 @@ def test_bad_backend_input_is_refused():
 
 
 def test_native_on_an_accelerator_is_refused(monkeypatch):
-    from ppo_jax.algos import ppo
+    from ppo_jax import trainer
 
     gpu = types.SimpleNamespace(platform="gpu")
-    monkeypatch.setattr(ppo.jax, "local_devices", lambda: [gpu])
+    monkeypatch.setattr(trainer.jax, "local_devices", lambda: [gpu])
     with pytest.raises(ValueError, match="use backend='mjx' there"):
-        ppo.resolve_devices(ppo_jax.TrainConfig(env="hopper", backend="native"))
+        trainer.resolve_devices(ppo_jax.TrainConfig(env="hopper", backend="native"))
 
 
 NATIVE_SMALL = dict(

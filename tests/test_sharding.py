@@ -18,9 +18,9 @@ from test_trainer import SMALL as CFG  # the same small PointMass config
 import envs
 import ppo_jax
 from ppo_jax import TrainConfig, losses
-from ppo_jax.algos.ppo import AXIS, make_train
 from ppo_jax.normalize import RunningStats
 from ppo_jax.normalize import update as update_stats
+from ppo_jax.trainer import AXIS, make_train
 
 pytestmark = pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
 
@@ -88,16 +88,16 @@ def test_learns_pointmass_on_two_devices():
     assert first < 40 and last >= 75, (first, last)
 
 
-def test_compiling_the_sharded_chunk_reuses_the_trace_of_make_train():
-    """``make_train`` traces the chunk (for its metric names) with the input shardings
-    ``compile_chunk`` gives it, so compiling it does not trace the task again."""
+def test_the_sharded_chunk_is_traced_once():
+    """``make_train`` traces no env step (``load`` and ``evaluate`` build one without
+    tracing the chunk); compiling the sharded chunk traces the task's step once."""
     task = envs.make("pointmass")
     traces = []
     step = task.step
     task.step = lambda state, action: (traces.append(1), step(state, action))[1]
     trainer = make_train(TrainConfig(**CFG, num_devices=2), task)
     state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
-    traced = len(traces)
-    assert traced > 0, "make_train traced the chunk"
-    trainer.compile_chunk(state)
-    assert len(traces) == traced
+    assert traces == []
+    compiled = trainer.compile_chunk(state)
+    assert len(traces) == 1
+    assert tuple(sorted(compiled.out_info[1])) == trainer.metric_names

@@ -1,5 +1,6 @@
 """The compiled trainer on the pure-JAX PointMass task: compile once, determinism,
-resume, traced hyperparameters, early stop, divergence handling, learning."""
+resume, traced hyperparameters, early stop, divergence handling, learning; the
+algorithm-agnostic parts for each of PPO, A2C and TRPO."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 
 import ppo_jax
 from ppo_jax import TrainConfig
-from ppo_jax.algos.ppo import make_train
+from ppo_jax.trainer import make_train
 
 SMALL = dict(
     env="pointmass",
@@ -25,8 +26,17 @@ SMALL = dict(
 )
 
 
-def small(**kw) -> TrainConfig:
-    return TrainConfig(**{**SMALL, **kw})
+ALGOS = ("ppo", "a2c", "trpo")
+#: SMALL for each algorithm (A2C has no minibatches or epochs).
+SMALL_BY_ALGO = {
+    "ppo": SMALL,
+    "a2c": {k: v for k, v in SMALL.items() if k not in ("num_minibatches", "update_epochs")} | {"algo": "a2c"},
+    "trpo": SMALL | {"algo": "trpo"},
+}
+
+
+def small(algo: str = "ppo", **kw) -> TrainConfig:
+    return TrainConfig(**{**SMALL_BY_ALGO[algo], **kw})
 
 
 def leaves_equal(a, b) -> bool:
@@ -38,7 +48,9 @@ def trainer():
     return make_train(small())
 
 
-def test_chunk_compiles_once(trainer):
+@pytest.mark.parametrize("algo", ALGOS)
+def test_chunk_compiles_once(algo):
+    trainer = make_train(small(algo))
     traces = []
 
     def chunk(state):
@@ -52,7 +64,7 @@ def test_chunk_compiles_once(trainer):
     jax.block_until_ready(m2)
     assert len(traces) == 1
     assert int(state.iteration) == 2 * trainer.config.iterations_per_chunk
-    assert m1["train/loss"].shape == (trainer.config.iterations_per_chunk,)
+    assert m1["train/param_norm"].shape == (trainer.config.iterations_per_chunk,)
 
 
 def test_same_seed_same_parameters_and_other_seed_differs(trainer):
@@ -102,14 +114,21 @@ def test_target_kl_stops_the_epochs():
     np.testing.assert_array_equal(m_capped["train/minibatch_updates"], mbs)  # one epoch, then stop
 
 
-def test_resume_equals_straight_training(tmp_path):
-    chunk_steps = small().steps_per_chunk
-    straight = ppo_jax.train(small(total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="straight"))
-    first = ppo_jax.train(small(total_timesteps=chunk_steps, output_dir=str(tmp_path), run_name="split"))
+@pytest.mark.parametrize("algo", ALGOS)
+def test_resume_equals_straight_training(tmp_path, algo):
+    chunk_steps = small(algo).steps_per_chunk
+    straight = ppo_jax.train(
+        small(algo, total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="straight")
+    )
+    first = ppo_jax.train(small(algo, total_timesteps=chunk_steps, output_dir=str(tmp_path), run_name="split"))
     assert int(first.state.iteration) == 3
     resumed = ppo_jax.train(
         small(
-            total_timesteps=2 * chunk_steps, output_dir=str(tmp_path), run_name="split", resume=str(tmp_path / "split")
+            algo,
+            total_timesteps=2 * chunk_steps,
+            output_dir=str(tmp_path),
+            run_name="split",
+            resume=str(tmp_path / "split"),
         )
     )
     assert int(resumed.state.iteration) == int(straight.state.iteration) == 6
@@ -159,7 +178,16 @@ def test_policy_maps_observations_into_the_action_box():
 def test_learns_pointmass(variant):
     """A random policy scores ~22 per episode; the preset must reach 75 within its budget
     (on one device, and on every device there is; ``test_sharding`` runs it on two)."""
-    cfg = ppo_jax.preset("pointmass", output_dir=None, progress=False, **variant)
+    check_learns(ppo_jax.preset("pointmass", output_dir=None, progress=False, **variant))
+
+
+@pytest.mark.parametrize("algo", ["a2c", "trpo"])
+def test_a2c_and_trpo_learn_pointmass(algo):
+    """The same bar for A2C and TRPO, with their presets (200k env steps, on every device there is)."""
+    check_learns(ppo_jax.preset("pointmass", algo=algo, output_dir=None, progress=False, eval_every=0))
+
+
+def check_learns(cfg: TrainConfig) -> None:
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]
     assert returns[0] < 40

@@ -1,0 +1,125 @@
+"""What the trainer and an algorithm agree on.
+
+An algorithm module (``ppo``, ``a2c``, ``trpo``) provides:
+
+- ``SETTINGS``: its defaults of the :class:`~ppo_jax.config.TrainConfig` fields
+  it reads whose default is its own (the config fills them in);
+- ``Hyperparams``: a subclass of :class:`Hyperparams` with its traced numbers;
+- ``make_learner(ctx) -> Learner``: its optimiser state and its update rule.
+
+The trainer (:mod:`ppo_jax.trainer`) does everything else: rollout, values,
+GAE, observation statistics, metrics, the chunk and the device mesh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ppo_jax.networks import Networks
+from ppo_jax.normalize import RunningStats
+from ppo_jax.rollout import observe
+
+if TYPE_CHECKING:
+    from ppo_jax.config import TrainConfig
+
+Params = dict[str, Any]  # {"policy": ..., "value": ...}
+Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class Hyperparams:
+    """The traced numbers every algorithm reads: float32 scalars, so one compiled
+    program serves any value. Subclasses add their own fields; :meth:`from_config`
+    fills each field from the config field of the same name."""
+
+    learning_rate: jax.Array
+    gamma: jax.Array
+    gae_lambda: jax.Array
+    reward_scale: jax.Array
+    anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig) -> Hyperparams:
+        def value(name: str) -> Any:
+            if name == "anneal_iterations":
+                return cfg.num_iterations if cfg.anneal_lr else jnp.inf
+            v = getattr(cfg, name)
+            return jnp.inf if v is None else v  # an unset bound (ppo's target_kl) never binds
+
+        return cls(**{f.name: jnp.asarray(value(f.name), jnp.float32) for f in dataclasses.fields(cls)})
+
+
+def current_learning_rate(hp: Hyperparams, iteration: jax.Array) -> jax.Array:
+    """Linear decay to zero at ``anneal_iterations`` (constant when that is infinite)."""
+    frac = jnp.clip(1.0 - iteration.astype(jnp.float32) / hp.anneal_iterations, 0.0, 1.0)
+    return hp.learning_rate * frac
+
+
+@struct.dataclass
+class Samples:
+    """One iteration's training data, flat ``[N, ...]`` (one device's share of it)."""
+
+    obs: jax.Array  # raw observations (the update normalises them)
+    raw_action: jax.Array  # the Gaussian sample, before clipping or squashing
+    log_prob: jax.Array  # behaviour log-probability of raw_action
+    value: jax.Array  # V(obs) at rollout time
+    advantage: jax.Array  # GAE(lambda), not normalised
+    ret: jax.Array  # advantage + value: the value target
+
+
+@dataclasses.dataclass(frozen=True)
+class Context:
+    """What an update rule may use: the config, the networks, and the device axis.
+
+    Inside the chunk's ``shard_map`` each device holds ``1 / num_devices`` of the
+    samples; :meth:`mean` averages over devices (the identity on one device).
+    """
+
+    cfg: TrainConfig
+    networks: Networks
+    axis: str | None  # mesh axis name inside shard_map; None on one device
+    num_devices: int
+
+    def mean(self, tree: Any) -> Any:
+        """The mean over devices of every leaf (each device's value is a mean over
+        equal-sized shares, so this is the mean over the whole batch)."""
+        return jax.lax.pmean(tree, self.axis) if self.axis else tree
+
+    def observe(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return observe(self.cfg.normalize_observations, stats, obs)
+
+    def policy(self, policy_params: Any, stats: RunningStats, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(mean, log_std)`` of the Gaussian over raw actions."""
+        return self.networks.policy.apply(policy_params, self.observe(stats, obs))
+
+    def value(self, value_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return self.networks.value.apply(value_params, self.observe(stats, obs))
+
+    @property
+    def local_batch(self) -> int:
+        """Samples on each device."""
+        return self.cfg.batch_size // self.num_devices
+
+    @property
+    def local_minibatch(self) -> int:
+        """Samples of one minibatch on each device."""
+        return self.cfg.minibatch_size // self.num_devices
+
+
+#: ``update(params, opt_state, samples, obs_stats, hparams, learning_rate, key)
+#: -> (params, opt_state, metrics)``; metrics are scalars, equal on every device.
+Update = Callable[[Params, Any, Samples, RunningStats, Any, jax.Array, jax.Array], tuple[Params, Any, Metrics]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """An algorithm's part of the compiled iteration."""
+
+    init: Callable[[Params], Any]  # optimiser state of fresh parameters
+    update: Update

@@ -1,0 +1,213 @@
+"""TRPO (Schulman et al. 2015) as sb3-contrib defines it.
+
+The policy takes one step per rollout: the natural gradient ``F^-1 g`` of the
+surrogate ``mean(A pi/pi_old)`` by ``cg_max_steps`` conjugate-gradient steps on
+Fisher-vector products (damping ``cg_damping``), scaled so the quadratic model of
+the KL reaches ``target_kl``, then shrunk by ``line_search_shrink`` until the
+step keeps ``KL(pi_old || pi) <= target_kl`` and improves the surrogate (at most
+``line_search_steps`` tries; none accepted leaves the policy as it was). The
+value function is then fitted by Adam: ``update_epochs`` epochs of
+``num_minibatches`` minibatches of the squared error to the GAE returns.
+Everything runs inside the compiled iteration, as fixed-trip loops.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from ppo_jax import losses
+from ppo_jax.algos import base
+from ppo_jax.algos.base import Context, Learner, Params, Samples
+from ppo_jax.normalize import RunningStats
+
+#: The config fields TRPO reads, at its defaults (sb3-contrib's ``TRPO``; the value
+#: function's minibatches are 128 transitions of the default 256 x 32 batch).
+SETTINGS: dict[str, Any] = dict(
+    unroll_length=32,
+    num_minibatches=64,
+    update_epochs=10,
+    learning_rate=1e-3,
+    gae_lambda=0.95,
+    normalize_advantages=True,
+    target_kl=0.01,
+    adam_eps=1e-5,
+    cg_max_steps=15,
+    cg_damping=0.1,
+    line_search_shrink=0.8,
+    line_search_steps=10,
+)
+
+
+@struct.dataclass
+class Hyperparams(base.Hyperparams):
+    target_kl: jax.Array
+    cg_damping: jax.Array
+    line_search_shrink: jax.Array
+
+
+Vector = jax.Array  # float32[P]: the policy's parameters, flattened
+
+
+def conjugate_gradient(
+    matvec: Callable[[Vector], Vector], b: Vector, steps: int, tol: float = 1e-10
+) -> tuple[Vector, jax.Array]:
+    """``x ~ A^-1 b`` by ``steps`` conjugate-gradient steps from ``x = 0`` (``A``
+    symmetric positive definite, given as ``matvec``); stops early (masked) once
+    ``|r|^2 < tol``. Returns ``x`` and ``|b - A x|^2``."""
+
+    def body(_, carry):
+        x, r, p, rr, done = carry
+        ap = matvec(p)
+        alpha = rr / jnp.vdot(p, ap)
+        x_new, r_new = x + alpha * p, r - alpha * ap
+        rr_new = jnp.vdot(r_new, r_new)
+        p_new = r_new + (rr_new / rr) * p
+        keep = lambda old, new: jnp.where(done, old, new)
+        return keep(x, x_new), keep(r, r_new), keep(p, p_new), keep(rr, rr_new), done | (rr_new < tol)
+
+    rr0 = jnp.vdot(b, b)
+    init = (jnp.zeros_like(b), b, b, rr0, rr0 < tol)
+    x, _, _, rr, _ = jax.lax.fori_loop(0, steps, body, init)
+    return x, rr
+
+
+def fisher_vector_product(
+    distribution: Callable[[Vector], tuple[jax.Array, jax.Array]],
+    theta: Vector,
+    damping: jax.Array,
+    mean: Callable[[jax.Array], jax.Array] = lambda x: x,
+) -> Callable[[Vector], Vector]:
+    """``v -> (F + damping I) v``, ``F`` the Fisher matrix of the diagonal Gaussian
+    policy at ``theta`` averaged over the samples: ``mean_i J_i^T M_i J_i`` with
+    ``J_i`` the Jacobian of sample ``i``'s ``(mean, log_std)`` and
+    ``M = diag(1/sigma^2, 2)`` the Gaussian's Fisher in those coordinates (the
+    Hessian of ``KL(pi_theta || pi)`` at ``pi = pi_theta``). ``mean`` averages over
+    devices."""
+    (mu, log_std), jvp = jax.linearize(distribution, theta)
+    _, vjp = jax.vjp(distribution, theta)
+    n = mu.shape[0]
+    precision = jnp.exp(-2.0 * log_std)
+
+    def fvp(v: Vector) -> Vector:
+        d_mu, d_log_std = jvp(v)
+        (g,) = vjp((precision * d_mu / n, 2.0 * d_log_std / n))
+        return mean(g) + damping * v
+
+    return fvp
+
+
+def line_search(
+    objective: Callable[[Vector], jax.Array],
+    kl: Callable[[Vector], jax.Array],
+    theta: Vector,
+    full_step: Vector,
+    objective0: jax.Array,
+    bound: jax.Array,
+    shrink: jax.Array,
+    steps: int,
+) -> tuple[Vector, dict[str, jax.Array]]:
+    """The first of ``theta + shrink^k full_step`` (``k = 0 .. steps-1``) with
+    ``kl <= bound`` and ``objective > objective0``; ``theta`` itself when none is.
+
+    All tries are evaluated (one batched pass) and the first acceptable one taken.
+    """
+    coefs = shrink ** jnp.arange(steps, dtype=jnp.float32)
+    candidates = theta + coefs[:, None] * full_step
+    objs, kls = jax.vmap(lambda t: (objective(t), kl(t)))(candidates)
+    ok = (kls <= bound) & (objs > objective0) & jnp.isfinite(objs) & jnp.isfinite(kls)
+    first, accepted = jnp.argmax(ok), ok.any()
+    new = jnp.where(accepted, candidates[first], theta)
+    return new, {
+        "line_search_accepted": accepted.astype(jnp.float32),
+        "step_fraction": jnp.where(accepted, coefs[first], 0.0),
+        "kl": jnp.where(accepted, kls[first], 0.0),
+        "surrogate_gain": jnp.where(accepted, objs[first] - objective0, 0.0),
+    }
+
+
+def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: RunningStats, hp: Hyperparams):
+    """The KL-constrained natural-gradient step of the policy."""
+    box = ctx.networks.box
+    adv = samples.advantage
+    if ctx.cfg.normalize_advantages:
+        adv = losses.normalize_advantages(adv, axis_name=ctx.axis)
+    theta0, unravel = ravel_pytree(policy_params)
+    distribution = lambda theta: ctx.policy(unravel(theta), stats, samples.obs)
+    mean0, log_std0 = distribution(theta0)
+
+    def local_objective(theta: Vector) -> jax.Array:
+        mean, log_std = distribution(theta)
+        return jnp.mean(adv * jnp.exp(box.log_prob(mean, log_std, samples.raw_action) - samples.log_prob))
+
+    def kl(theta: Vector) -> jax.Array:
+        mean, log_std = distribution(theta)
+        return ctx.mean(jnp.mean(losses.gaussian_kl(mean0, log_std0, mean, log_std)))
+
+    objective0, grad = jax.value_and_grad(local_objective)(theta0)
+    objective0, grad = ctx.mean(objective0), ctx.mean(grad)  # the whole batch's, on every device
+    fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean)
+    direction, residual = conjugate_gradient(fvp, grad, ctx.cfg.cg_max_steps)
+    curvature = jnp.vdot(direction, fvp(direction))
+    scale = jnp.sqrt(2.0 * hp.target_kl / curvature)
+    scale = jnp.where((curvature > 0) & jnp.isfinite(scale), scale, 0.0)
+    objective = lambda theta: ctx.mean(local_objective(theta))
+    theta, metrics = line_search(
+        objective,
+        kl,
+        theta0,
+        scale * direction,
+        objective0,
+        hp.target_kl,
+        hp.line_search_shrink,
+        ctx.cfg.line_search_steps,
+    )
+    metrics |= {
+        "surrogate": objective0,
+        "policy_grad_norm": jnp.linalg.norm(grad),
+        "cg_residual": residual,
+        "entropy": ctx.mean(jnp.mean(box.entropy(log_std0))),
+    }
+    return unravel(theta), metrics
+
+
+def value_step(ctx: Context, stats, lr, carry, mb: Samples):
+    """One Adam step on ``mean((R - V)^2)`` over a minibatch (every device's share)."""
+    value_params, opt_state = carry
+    value_loss = lambda p: jnp.mean(jnp.square(mb.ret - ctx.value(p, stats, mb.obs)))
+    loss, grads = jax.value_and_grad(value_loss)(value_params)
+    loss, grads = ctx.mean(loss), ctx.mean(grads)
+    updates, opt_state = optax.scale_by_adam(eps=ctx.cfg.adam_eps).update(grads, opt_state, value_params)
+    value_params = jax.tree.map(lambda p, u: p - lr * u, value_params, updates)
+    return (value_params, opt_state), (loss, optax.global_norm(grads))
+
+
+def fit_value(ctx: Context, value_params: Any, opt_state: Any, samples: Samples, stats, lr, key):
+    """``update_epochs`` epochs of shuffled minibatches."""
+    n_mb, mb_size = ctx.cfg.num_minibatches, ctx.local_minibatch
+
+    def one_epoch(carry, epoch_key):
+        perm = jax.random.permutation(epoch_key, ctx.local_batch)
+        mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), samples)
+        return jax.lax.scan(functools.partial(value_step, ctx, stats, lr), carry, mbs)
+
+    keys = jax.random.split(key, ctx.cfg.update_epochs)
+    (value_params, opt_state), (losses_, norms) = jax.lax.scan(one_epoch, (value_params, opt_state), keys)
+    return value_params, opt_state, {"value_loss": losses_.mean(), "value_grad_norm": norms.mean()}
+
+
+def make_learner(ctx: Context) -> Learner:
+    def update(params: Params, opt_state, samples: Samples, stats, hp: Hyperparams, lr, key):
+        policy_params, policy_metrics = policy_step(ctx, params["policy"], samples, stats, hp)
+        value_params, opt_state, value_metrics = fit_value(ctx, params["value"], opt_state, samples, stats, lr, key)
+        return {"policy": policy_params, "value": value_params}, opt_state, {**policy_metrics, **value_metrics}
+
+    # Adam's state covers only the value function: the policy moves by the natural-gradient step.
+    return Learner(init=lambda params: optax.scale_by_adam(eps=ctx.cfg.adam_eps).init(params["value"]), update=update)

@@ -1,0 +1,263 @@
+"""The algorithm-agnostic trainer: train state, device mesh and the compiled chunk.
+
+One iteration is rollout -> values -> GAE -> the algorithm's update
+(:mod:`ppo_jax.algos`) -> observation statistics -> metrics. :func:`make_train`
+returns pure functions; ``Trainer.chunk`` scans ``iterations_per_chunk`` of
+them and is the one function the host ``jax.jit``-s.
+
+Several devices (``num_devices``, e.g. the host devices ppo_jax exposes on a
+multi-core CPU): the chunk is a ``shard_map`` over a one-axis mesh. Each device
+steps its slice of the env batch and updates on its slice of every (mini)batch;
+the algorithm averages gradients and statistics across devices
+(:meth:`~ppo_jax.algos.base.Context.mean`), so the parameters stay identical
+everywhere and an update is that of the whole batch. The train state keeps its
+global shapes, so checkpoints do not depend on the device count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+import envs
+from ppo_jax import algos
+from ppo_jax.algos.base import Context, Hyperparams, Metrics, Params, Samples, current_learning_rate
+from ppo_jax.config import TrainConfig
+from ppo_jax.gae import compute_gae
+from ppo_jax.networks import Networks, make_networks
+from ppo_jax.normalize import RunningStats
+from ppo_jax.normalize import update as update_stats
+from ppo_jax.rollout import make_rollout
+
+
+@struct.dataclass
+class TrainState:
+    """Everything needed to continue a run bit for bit."""
+
+    params: Params  # {"policy": ..., "value": ...}
+    opt_state: optax.OptState  # the algorithm's optimiser state
+    obs_stats: RunningStats
+    env_state: Any  # envs.wrappers.EpisodeStatsState, batched
+    key: jax.Array  # uint32[2]
+    iteration: jax.Array  # int32[]: iterations done; env steps = iteration * batch_size
+    hparams: Hyperparams  # the algorithm's traced numbers
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The pure functions of one configured run (no state of their own)."""
+
+    config: TrainConfig
+    env: Any  # batched training env (all num_envs environments)
+    networks: Networks
+    init: Callable[[jax.Array], TrainState]
+    iteration: Callable[[TrainState], tuple[TrainState, Metrics]]  # one device's view (see make_train)
+    chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
+    devices: tuple[Any, ...]  # the chunk runs on these; the env batch is split over them
+    state_shape: Any  # the train state's ShapeDtypeStructs, laid out as the chunk takes them
+
+    @functools.cached_property
+    def metric_names(self) -> tuple[str, ...]:
+        """The names of the chunk's metrics (traces the chunk; a compiled chunk's
+        ``out_info`` has them without a trace)."""
+        return tuple(sorted(jax.eval_shape(self.chunk, self.state_shape)[1]))
+
+    @property
+    def mesh(self) -> Mesh:
+        """The one-axis (:data:`AXIS`) mesh of :attr:`devices` the chunk's ``shard_map`` uses."""
+        return device_mesh(self.devices)
+
+    def shardings(self, state: TrainState) -> Any:
+        """The placement of every leaf of ``state`` the chunk works on: the env
+        states split along the env axis over :attr:`devices`, the rest replicated."""
+        return state_shardings(state, self.mesh)
+
+    def compile_chunk(self, state: TrainState) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
+        """``chunk`` compiled ahead of time for states laid out like ``state`` (donated)."""
+        return self.trace_chunk(state).lower().compile()
+
+    def trace_chunk(self, state: TrainState) -> jax.stages.Traced:
+        """The jitted ``chunk`` traced for states laid out like ``state`` (donated): the
+        first of :meth:`compile_chunk`'s stages (``.lower().compile()`` finishes it).
+
+        The output state keeps :meth:`shardings`: XLA would otherwise give the
+        zero-size leaves of MJX data (e.g. ``mocap_pos`` ``[B, 0, 3]``) back
+        replicated, and the next call would be refused.
+        """
+        if len(self.devices) == 1:
+            return jax.jit(self.chunk, donate_argnums=0).trace(state)
+        shardings = self.shardings(state)
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        fn = jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
+        return fn.trace(state)
+
+    def place(self, state: TrainState) -> TrainState:
+        """``state`` on :attr:`devices`, laid out as :meth:`shardings` says (call it on a
+        fresh or restored state before the first ``chunk``)."""
+        if len(self.devices) == 1:
+            return jax.device_put(state, self.devices[0])
+        return jax.jit(lambda s: s, out_shardings=self.shardings(state))(state)
+
+
+#: Name of the mesh axis the env batch is split along.
+AXIS = "envs"
+
+
+def device_mesh(devices: tuple[Any, ...]) -> Mesh:
+    """The one-axis mesh of ``devices`` along :data:`AXIS`."""
+    return Mesh(np.array(devices), (AXIS,))
+
+
+def state_specs(state: TrainState) -> TrainState:
+    """``PartitionSpec`` of every leaf: the env axis of ``env_state`` on :data:`AXIS`."""
+    split, whole = PartitionSpec(AXIS), PartitionSpec()
+    specs = jax.tree.map(lambda _: whole, state)
+    return specs.replace(env_state=jax.tree.map(lambda _: split, state.env_state))
+
+
+def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
+    """``NamedSharding`` of every leaf on ``mesh``, as :func:`state_specs` lays it out."""
+    return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
+
+
+def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
+    """The devices of ``cfg.num_devices`` (``None``: as many local devices as give each
+    a whole share of the envs and of each minibatch); refuses more than are visible.
+    The native backend runs on one CPU device (refused elsewhere)."""
+    available = jax.local_devices()
+    if cfg.backend == "native":
+        if available[0].platform != "cpu":
+            raise ValueError(
+                f"backend='native' runs MuJoCo's C engine on the host CPU, but JAX runs on "
+                f"{available[0].platform}; use backend='mjx' there"
+            )
+        # One device; the mujoco.batch threads use the cores. A host callback inside a
+        # shard_map over host devices deadlocks with one PJRT thread per device, and with
+        # three it ran no faster than one device (docs/BENCHMARKS.md, native backend).
+        return tuple(available[:1])
+    n = len(available) if cfg.num_devices is None else cfg.num_devices
+    if n > len(available):
+        raise ValueError(
+            f"num_devices={n} but only {len(available)} {available[0].platform} devices are visible; "
+            f"use num_devices={len(available)} or fewer"
+        )
+    if cfg.num_devices is None:  # the largest count that divides the sizes
+        while n > 1 and (cfg.num_envs % n or cfg.minibatch_size % n):
+            n -= 1
+    # An explicit count that does not divide the sizes is refused by TrainConfig's validation.
+    return tuple(available[:n])
+
+
+def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
+    """Builds the pure training functions for ``cfg`` on ``task`` (default:
+    ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``). Traces only
+    ``init``, for the train state's shapes; the chunk is traced when it is compiled.
+
+    ``Trainer.chunk`` runs on ``Trainer.devices``. ``Trainer.iteration`` is one
+    device's iteration: with one device, the whole iteration on all ``num_envs``
+    environments; with several, it runs only inside the chunk's ``shard_map``.
+    """
+    algo = algos.get(cfg.algo)
+    task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs) if task is None else task
+    devices = resolve_devices(cfg)
+    n_dev = len(devices)
+    axis = AXIS if n_dev > 1 else None
+    env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length)
+    local_env = envs.wrap_for_training(task, cfg.num_envs // n_dev, cfg.episode_length) if axis else env
+    networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
+    ctx = Context(cfg, networks, axis, n_dev)
+    learner = algo.make_learner(ctx)
+    rollout = make_rollout(local_env, networks, cfg.unroll_length, cfg.normalize_observations)
+    total = (lambda x: jax.lax.psum(x, axis)) if axis else (lambda x: x)  # noqa: E731
+
+    def init(key: jax.Array) -> TrainState:
+        key, env_key, pi_key, v_key = jax.random.split(key, 4)
+        env_state = env.reset(env_key)
+        dummy = jnp.zeros((1, task.observation_size), jnp.float32)
+        params = {"policy": networks.policy.init(pi_key, dummy), "value": networks.value.init(v_key, dummy)}
+        return TrainState(
+            params=params,
+            opt_state=learner.init(params),
+            obs_stats=RunningStats.create(task.observation_size),
+            env_state=env_state,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            hparams=algo.Hyperparams.from_config(cfg),
+        )
+
+    def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
+        hp = state.hparams
+        key, rollout_key, update_key = jax.random.split(state.key, 3)
+        if axis:  # each device its own actions and minibatches
+            device = jax.lax.axis_index(axis)
+            rollout_key, update_key = jax.random.fold_in(rollout_key, device), jax.random.fold_in(update_key, device)
+        env_state, tr, sums = rollout(state.params["policy"], state.obs_stats, state.env_state, rollout_key)
+
+        values = ctx.value(state.params["value"], state.obs_stats, tr.obs)
+        next_values = ctx.value(state.params["value"], state.obs_stats, tr.final_obs)
+        advantages, returns = compute_gae(
+            tr.reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
+        )
+        flat = lambda x: x.reshape((ctx.local_batch,) + x.shape[2:])  # noqa: E731
+        samples = Samples(
+            flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(values), flat(advantages), flat(returns)
+        )
+
+        lr = current_learning_rate(hp, state.iteration)
+        params, opt_state, train_metrics = learner.update(
+            state.params, state.opt_state, samples, state.obs_stats, hp, lr, update_key
+        )
+        obs_stats = update_stats(state.obs_stats, tr.obs, axis) if cfg.normalize_observations else state.obs_stats
+
+        steps = jnp.float32(cfg.batch_size)
+        metrics = {f"train/{k}": v for k, v in train_metrics.items()}
+        metrics["train/learning_rate"] = lr
+        metrics["train/param_norm"] = optax.global_norm(params)
+        metrics["train/value_mean"] = ctx.mean(values.mean())
+        metrics["train/return_target_mean"] = ctx.mean(returns.mean())
+        sums = total(sums)
+        metrics["episode/count"] = sums.count
+        metrics["episode/return"] = sums.return_sum / jnp.maximum(sums.count, 1.0)
+        metrics["episode/length"] = sums.length_sum / jnp.maximum(sums.count, 1.0)
+        metrics["rollout/reward"] = ctx.mean(tr.reward.mean())
+        metrics["rollout/terminated"] = ctx.mean(tr.terminated.mean())
+        metrics["rollout/truncated"] = ctx.mean(tr.truncated.mean())
+        metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
+        new_state = TrainState(params, opt_state, obs_stats, env_state, key, state.iteration + 1, hp)
+        return new_state, metrics
+
+    def local_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+        """``iterations_per_chunk`` iterations; metrics stacked along a leading axis."""
+        return jax.lax.scan(lambda s, _: iteration(s), state, None, length=cfg.iterations_per_chunk)
+
+    state_shape = jax.eval_shape(init, jax.random.PRNGKey(0))
+    if axis:
+        specs, mesh = state_specs(state_shape), device_mesh(devices)
+        # check_vma=False: MJX's solver has lax.cond branches whose outputs differ in
+        # their varying-axis types; every output here is made device-invariant by pmean.
+        chunk = jax.shard_map(
+            local_chunk,
+            mesh=mesh,
+            in_specs=(specs,),
+            out_specs=(specs, PartitionSpec()),
+            check_vma=False,
+        )
+        # Shapes laid out as the compiled chunk's inputs are (Trainer.shardings), so that
+        # a trace of them is the one jit reuses when the chunk is compiled.
+        state_shape = jax.tree.map(
+            lambda x, sharding: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+            state_shape,
+            state_shardings(state_shape, mesh),
+        )
+    else:
+        chunk = local_chunk
+    return Trainer(cfg, env, networks, init, iteration, chunk, devices, state_shape)
