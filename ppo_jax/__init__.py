@@ -44,9 +44,18 @@ if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""
         _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_host_devices()}"
     ).strip()
 
-# `ppo_jax.evaluate` is the scoring function: the module of that name (for
-# `python -m ppo_jax.evaluate`) is callable as it (see ppo_jax/_modules.py).
-import ppo_jax.evaluate  # noqa: E402, F401  (binds ppo_jax.evaluate)
+
+def __getattr__(name: str):
+    """``ppo_jax.evaluate``, the scoring function, is the module of that name (for
+    ``python -m ppo_jax.evaluate``), callable as the function (ppo_jax/_modules.py);
+    imported on first use, so that ``python -m`` runs it only once."""
+    if name == "evaluate":
+        import importlib
+
+        return importlib.import_module("ppo_jax.evaluate")
+    raise AttributeError(f"module 'ppo_jax' has no attribute {name!r}")
+
+
 from ppo_jax import algos, gae, losses  # noqa: E402
 from ppo_jax.algos.base import Hyperparams  # noqa: E402
 from ppo_jax.checkpoint import CheckpointError  # noqa: E402

@@ -93,6 +93,7 @@ import argparse
 import contextlib
 import functools
 import importlib.metadata
+import importlib.util
 import io
 import json
 import math
@@ -633,6 +634,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.iterations < 1:
         parser.error("--iterations must be >= 1")
+    if not args.no_brax and importlib.util.find_spec("brax") is None:
+        parser.error("Brax is not installed: pip install -e '.[bench]' (or pass --no-brax)")
 
     print(header(), flush=True)
     rows = _ROWS

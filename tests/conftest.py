@@ -10,8 +10,11 @@ from typing import Any
 
 import pytest
 
-os.environ.setdefault("PJRT_NPROC", "1")
 os.environ.setdefault("PPO_JAX_CACHE", str(Path.home() / ".cache" / "ppo_jax" / "xla-tests"))
+
+import ppo_jax  # noqa: E402, F401  (first: its process-wide XLA settings, see ppo_jax/__init__.py)
+
+# isort: split
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
