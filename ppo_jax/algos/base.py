@@ -112,6 +112,13 @@ class Context:
         return self.cfg.minibatch_size // self.num_devices
 
 
+def shuffled_minibatches(ctx: Context, samples: Samples, key: jax.Array) -> Samples:
+    """This device's ``samples`` in a random order, as ``[num_minibatches, minibatch, ...]``."""
+    perm = jax.random.permutation(key, ctx.local_batch)
+    shape = (ctx.cfg.num_minibatches, ctx.local_minibatch)
+    return jax.tree.map(lambda x: x[perm].reshape(shape + x.shape[1:]), samples)
+
+
 #: ``update(params, opt_state, samples, obs_stats, hparams, learning_rate, key)
 #: -> (params, opt_state, metrics)``; metrics are scalars, equal on every device.
 Update = Callable[[Params, Any, Samples, RunningStats, Any, jax.Array, jax.Array], tuple[Params, Any, Metrics]]

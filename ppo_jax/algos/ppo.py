@@ -99,9 +99,7 @@ def minibatch_step(ctx: Context, stats, hp, lr, carry, mb: Samples):
 
 def epoch(ctx: Context, samples: Samples, stats, hp: Hyperparams, lr, carry, key):
     """One pass over ``samples`` in shuffled minibatches; stops the next epochs past ``target_kl``."""
-    n_mb, mb_size = ctx.cfg.num_minibatches, ctx.local_minibatch
-    perm = jax.random.permutation(key, ctx.local_batch)
-    mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), samples)
+    mbs = base.shuffled_minibatches(ctx, samples, key)
     params, opt_state, stopped = carry
     step = functools.partial(minibatch_step, ctx, stats, hp, lr)
     (params, opt_state, _), (m, applied) = jax.lax.scan(step, (params, opt_state, stopped), mbs)

@@ -191,11 +191,9 @@ def value_step(ctx: Context, stats, lr, carry, mb: Samples):
 
 def fit_value(ctx: Context, value_params: Any, opt_state: Any, samples: Samples, stats, lr, key):
     """``update_epochs`` epochs of shuffled minibatches."""
-    n_mb, mb_size = ctx.cfg.num_minibatches, ctx.local_minibatch
 
     def one_epoch(carry, epoch_key):
-        perm = jax.random.permutation(epoch_key, ctx.local_batch)
-        mbs = jax.tree.map(lambda x: x[perm].reshape((n_mb, mb_size) + x.shape[1:]), samples)
+        mbs = base.shuffled_minibatches(ctx, samples, epoch_key)
         return jax.lax.scan(functools.partial(value_step, ctx, stats, lr), carry, mbs)
 
     keys = jax.random.split(key, ctx.cfg.update_epochs)
