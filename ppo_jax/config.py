@@ -459,12 +459,14 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
 
 # A2C and TRPO: Stable-Baselines3's settings (the algorithms' defaults, 64x64 networks)
 # on a vectorised batch: A2C's 5 steps per env on 8 envs (one update per 40 env steps,
-# SB3 one per 5), TRPO's 2048-step rollout as 64 envs x 32 steps, its value function
+# SB3 one per 5), TRPO's 2048-step rollout as 8 envs x 256 steps (64 x 32 runs twice as
+# fast but scored 1848 against 2459 on Hopper and 4000 against 4300 on HalfCheetah, 3 seeds:
+# GAE over short segments leans on the value function's bootstrap), its value function
 # fitted in minibatches of 128; 1M env steps, the budget of the published tables.
 _SB3_BUDGET = dict(total_timesteps=1_000_000, eval_every=10, num_eval_envs=16)
 _A2C = dict(num_envs=8, unroll_length=5, iterations_per_chunk=250, **_SB3_BUDGET)
 _TRPO = dict(
-    num_envs=64, unroll_length=32, num_minibatches=16, update_epochs=10, iterations_per_chunk=10, **_SB3_BUDGET
+    num_envs=8, unroll_length=256, num_minibatches=16, update_epochs=10, iterations_per_chunk=10, **_SB3_BUDGET
 )
 _SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
 _TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
