@@ -83,22 +83,21 @@ def _new_run_dir(cfg: TrainConfig) -> Path:
     return run_dir
 
 
+def _changes(saved: TrainConfig, cfg: TrainConfig, fields: tuple[str, ...], sep: str) -> list[str]:
+    """``"name{sep}old -> new"`` for each of ``fields`` whose value differs."""
+    return [
+        f"{k}{sep}{getattr(saved, k)!r} -> {getattr(cfg, k)!r}" for k in fields if getattr(saved, k) != getattr(cfg, k)
+    ]
+
+
 def traced_changes(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
     """The traced settings a resume changes (they take effect; nothing recompiles for them)."""
-    return [
-        f"{k} {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
-        for k in TRACED_FIELDS
-        if getattr(saved, k) != getattr(cfg, k)
-    ]
+    return _changes(saved, cfg, TRACED_FIELDS, " ")
 
 
 def check_resumable(saved: TrainConfig, cfg: TrainConfig) -> None:
     """Refuses a resume that changes the shapes of the compiled program."""
-    changed = [
-        f"{k}: {getattr(saved, k)!r} -> {getattr(cfg, k)!r}"
-        for k in STATIC_FIELDS
-        if getattr(saved, k) != getattr(cfg, k)
-    ]
+    changed = _changes(saved, cfg, STATIC_FIELDS, ": ")
     if changed:
         raise ValueError(
             "cannot resume with settings that change the compiled program (" + "; ".join(changed) + "); "
@@ -174,17 +173,19 @@ def _evals_from_metrics(metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]
     return out
 
 
-def _open_run_dir(cfg: TrainConfig) -> tuple[Path | None, bool]:
-    """``(run directory or None, whether it is a resume)``; refuses a resume that cannot work."""
+def _open_run_dir(cfg: TrainConfig) -> tuple[Path | None, TrainConfig | None]:
+    """``(run directory or None, the resumed run's saved config or None)``; refuses a
+    resume that cannot work."""
     if not cfg.resume:
-        return (_new_run_dir(cfg) if cfg.output_dir is not None else None), False
+        return (_new_run_dir(cfg) if cfg.output_dir is not None else None), None
     resume_dir = Path(cfg.resume)
     if not (resume_dir / "config.json").exists():
         raise FileNotFoundError(
             f"--resume {resume_dir}: no run there (config.json is missing); pass a run directory made by ppo_jax.train"
         )
-    check_resumable(TrainConfig.load(resume_dir / "config.json"), cfg)
-    return resume_dir, True
+    saved = TrainConfig.load(resume_dir / "config.json")
+    check_resumable(saved, cfg)
+    return resume_dir, saved
 
 
 def _restore(trainer: Trainer, checkpointer: Checkpointer) -> TrainState:
@@ -275,18 +276,19 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     with the chunk's last iteration's metrics (``train/``, ``episode/``,
     ``env/`` prefixes) and, when one ran, the evaluation (``eval/``).
     """
-    run_dir, resuming = _open_run_dir(cfg)
+    run_dir, saved = _open_run_dir(cfg)
+    resuming = saved is not None
     trainer = make_train(cfg)
     checkpointer = Checkpointer(run_dir / "checkpoints") if run_dir is not None else None
 
     # ---- the starting state
     t_setup = time.perf_counter()
     init_key, eval_key = jax.random.split(jax.random.PRNGKey(cfg.seed))
-    if resuming:
+    if saved is not None:
         assert checkpointer is not None
         state = _restore(trainer, checkpointer)
         it = int(state.iteration)
-        changed = traced_changes(TrainConfig.load(run_dir / "config.json"), cfg)
+        changed = traced_changes(saved, cfg)
         log(
             f"resumed {run_dir} at iteration {it} ({it * cfg.batch_size:,} env steps)"
             + (f"; new values: {', '.join(changed)}" if changed else "")

@@ -74,4 +74,5 @@ def make_learner(ctx: Context) -> Learner:
         params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
         return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}
 
+    # The threshold and alpha only enter `update`; the state (zero mean squares) does not depend on them.
     return Learner(init=lambda params: optimizer(1.0, 0.99, eps).init(params), update=update)
