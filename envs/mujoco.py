@@ -67,6 +67,10 @@ SOLVERS: dict[str, mujoco.mjtSolver] = {
 }
 SOLVER_NAMES = {int(v): k for k, v in SOLVERS.items()}
 
+#: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data;
+#: both backends treat a step that reaches them as a failed one (see :class:`MjxPhysics`).
+MAXVAL = 1e10
+
 
 def asset_path(xml_file: str) -> str:
     """Path of ``xml_file``: absolute paths as given, else Gymnasium's assets."""
@@ -289,9 +293,9 @@ class MjxPhysics:
         data = self._init_data(qpos, qvel)
         if qacc_warmstart is not None:
             data = data.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, jnp.float32))
-        zero = jnp.zeros((), jnp.float32)
-        metrics = _float32(task._reset_metrics(data, jnp))
-        return State(data, task._get_obs(data, jnp).astype(jnp.float32), zero, jnp.zeros((), bool), metrics, key)
+        zero, no = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
+        metrics = {**_float32(task._reset_metrics(data, jnp)), "physics_resets": zero}
+        return State(data, task._get_obs(data, jnp).astype(jnp.float32), zero, no, metrics, key, truncated=no)
 
     def step(self, state: State, action: jax.Array) -> State:
         task = self.task
@@ -301,12 +305,25 @@ class MjxPhysics:
         if self._rne:  # Gymnasium calls mj_rnePostConstraint after every step
             data = mjx.rne_postconstraint(self.model, data)
         reward, terminated, metrics = task._transition(data0, data, action, jnp)
+        obs = task._get_obs(data, jnp).astype(jnp.float32)
+        reward = jnp.asarray(reward, jnp.float32)
+        # A step that left the physics non-finite or beyond mjMAXVAL is undone, as on the
+        # native backend: the state before it, zero observation and reward, truncated.
+        failed = ~(
+            jnp.all(jnp.abs(data.qpos) <= MAXVAL)
+            & jnp.all(jnp.abs(data.qvel) <= MAXVAL)
+            & jnp.all(jnp.isfinite(obs))
+            & jnp.isfinite(reward)
+        )
+        keep = lambda ok, bad: jnp.where(failed, bad, ok)  # noqa: E731
+        metrics = {k: keep(v, 0.0) for k, v in _float32(metrics).items()}
         return state.replace(
-            physics=data,
-            obs=task._get_obs(data, jnp).astype(jnp.float32),
-            reward=jnp.asarray(reward, jnp.float32),
-            terminated=jnp.asarray(terminated, bool),
-            metrics=_float32(metrics),
+            physics=jax.tree.map(keep, data, data0),
+            obs=keep(obs, 0.0),
+            reward=keep(reward, 0.0),
+            terminated=jnp.asarray(terminated, bool) & ~failed,
+            truncated=failed,
+            metrics={**metrics, "physics_resets": failed.astype(jnp.float32)},
         )
 
     def _init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:

@@ -53,11 +53,10 @@ import numpy as np
 from flax import struct
 
 from envs.base import State
+from envs.mujoco import MAXVAL
 
 #: Arena of each ``MjData`` of a persistent batch (see the module docstring).
 ARENA_BYTES = 512 * 1024
-#: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data.
-MAXVAL = 1e10
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 

@@ -28,18 +28,19 @@ def compute_gae(
 
     Returns:
       ``(advantages, returns)`` with
-      ``delta_t = r_t + gamma (1 - terminated_t) next_values_t - values_t``,
-      ``A_t = delta_t + gamma lambda (1 - (terminated_t or truncated_t)) A_{t+1}``
-      (``A_T = 0`` beyond the last step) and ``returns = advantages + values``.
+      ``delta_t = r_t + gamma next_values_t - values_t`` (``r_t - values_t`` where
+      ``terminated_t``), ``A_t = delta_t + gamma lambda A_{t+1}`` (``delta_t`` where the
+      episode ended, ``A_T = 0`` beyond the last step) and ``returns = advantages + values``.
+      What ends an episode is selected away (``where``), not multiplied by zero, so a
+      non-finite value at a termination does not reach any advantage.
     """
-    terminated = terminated.astype(jnp.float32)
-    episode_goes_on = 1.0 - jnp.maximum(terminated, truncated.astype(jnp.float32))
-    deltas = rewards + gamma * (1.0 - terminated) * next_values - values
+    done = terminated | truncated
+    deltas = rewards + gamma * jnp.where(terminated, 0.0, next_values) - values
 
     def backward(next_adv: jax.Array, xs: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
-        delta, goes_on = xs
-        adv = delta + gamma * gae_lambda * goes_on * next_adv
+        delta, ends = xs
+        adv = delta + gamma * gae_lambda * jnp.where(ends, 0.0, next_adv)
         return adv, adv
 
-    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, episode_goes_on), reverse=True)
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, done), reverse=True)
     return advantages, advantages + values

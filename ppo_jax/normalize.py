@@ -35,23 +35,23 @@ class RunningStats:
 def update(stats: RunningStats, batch: jax.Array, axis_name: str | None = None) -> RunningStats:
     """Merges a batch ``[..., D]`` into ``stats`` (exact, order independent up to rounding).
 
+    Observations with a non-finite entry are left out (a blown-up environment
+    cannot poison the statistics); a batch with none left changes nothing.
     With ``axis_name`` (inside ``shard_map``), the batch is the union of every
-    device's ``batch`` along that mesh axis, all of the same size, and every
-    device gets the same result.
+    device's ``batch`` along that mesh axis, and every device gets the same result.
     """
     x = batch.reshape(-1, batch.shape[-1]).astype(jnp.float32)
-    n = jnp.asarray(x.shape[0], jnp.float32)
-    batch_mean = x.mean(0)
-    if axis_name is not None:
-        batch_mean = jax.lax.pmean(batch_mean, axis_name)
-        n = jax.lax.psum(n, axis_name)
-    batch_m2 = jnp.sum(jnp.square(x - batch_mean), 0)
-    if axis_name is not None:
-        batch_m2 = jax.lax.psum(batch_m2, axis_name)
+    finite = jnp.all(jnp.isfinite(x), axis=1, keepdims=True)
+    x = jnp.where(finite, x, 0.0)
+    total_of = (lambda v: jax.lax.psum(v, axis_name)) if axis_name is not None else (lambda v: v)  # noqa: E731
+    n = total_of(jnp.sum(finite, dtype=jnp.float32))
+    safe_n = jnp.maximum(n, 1.0)
+    batch_mean = total_of(jnp.sum(x, 0)) / safe_n
+    batch_m2 = total_of(jnp.sum(jnp.where(finite, jnp.square(x - batch_mean), 0.0), 0))
     total = stats.count + n
     delta = batch_mean - stats.mean
-    mean = stats.mean + delta * (n / total)
-    m2 = stats.m2 + batch_m2 + jnp.square(delta) * stats.count * n / total
+    mean = stats.mean + delta * (n / jnp.maximum(total, 1.0))
+    m2 = stats.m2 + batch_m2 + jnp.square(delta) * stats.count * n / jnp.maximum(total, 1.0)
     return RunningStats(mean, m2, total)
 
 

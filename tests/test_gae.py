@@ -51,3 +51,23 @@ def test_truncation_bootstraps_and_termination_does_not():
     adv_term, _ = compute_gae(r, v, nv, cut, no, 0.5, 1.0)
     assert float(adv_trunc[0, 0]) == pytest.approx(1.0 + 0.5 * 10.0)  # bootstraps from the final obs
     assert float(adv_term[0, 0]) == pytest.approx(1.0)  # no bootstrap, nothing from step 1
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_value_at_a_termination_reaches_no_advantage(bad):
+    """Where an episode terminates, the next value is not used: selected away, so a NaN or
+    inf there (e.g. the value of a blown-up final state) leaves every advantage as without it."""
+    rng = np.random.default_rng(1)
+    T, B = 9, 3
+    rewards, values = rng.normal(size=(2, T, B)).astype(np.float32)
+    next_values = rng.normal(size=(T, B)).astype(np.float32)
+    terminated = np.zeros((T, B), bool)
+    terminated[4, :] = True
+    truncated = np.zeros((T, B), bool)
+    truncated[6, 1] = True
+    poisoned = next_values.copy()
+    poisoned[4, :] = bad
+    adv, ret = compute_gae(rewards, values, poisoned, terminated, truncated, 0.99, 0.95)
+    ref_adv, ref_ret = loop_gae(rewards, values, next_values, terminated, truncated, 0.99, 0.95)
+    assert np.isfinite(adv).all() and np.isfinite(ret).all()
+    np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)

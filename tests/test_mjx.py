@@ -60,6 +60,34 @@ def test_reset_without_forward_steps_as_with_it(name, compiled_task):
         np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
 
+def test_a_failed_step_is_undone_truncated_and_counted(compiled_task):
+    """An environment whose step leaves the physics non-finite (or beyond mjMAXVAL) gets back
+    its state before the step, a zero observation and reward, ``truncated`` and a count in
+    ``physics_resets``; the batch's other environments step as they would have."""
+    task = compiled_task("hopper")
+    env, n = task.env, task.batch_size
+    s0 = task.reset(jax.random.split(jax.random.PRNGKey(5), n))
+    s0 = jax.device_get(s0)
+    qpos, qvel = np.array(s0.physics.qpos), np.array(s0.physics.qvel)
+    qvel[1, 0] = 1e30
+    qpos[2, 1] = np.nan
+    broken = s0.replace(physics=s0.physics.replace(qpos=qpos, qvel=qvel))
+    action = np.full((n, env.action_size), 0.5, np.float32)
+    out, ref = jax.device_get(task.step(broken, action)), jax.device_get(task.step(s0, action))
+    expected = np.zeros(n, bool)
+    expected[1:3] = True
+    np.testing.assert_array_equal(out.truncated, expected)
+    np.testing.assert_array_equal(out.metrics["physics_resets"], expected.astype(np.float32))
+    assert not ref.truncated.any() and not ref.metrics["physics_resets"].any()
+    assert np.isfinite(out.obs).all() and np.isfinite(out.reward).all()
+    np.testing.assert_array_equal(out.obs[1:3], 0.0)
+    assert not out.terminated[1:3].any()
+    np.testing.assert_array_equal(out.physics.qvel[1:3], qvel[1:3], "kept its state before the step")
+    keep = ~expected
+    np.testing.assert_array_equal(out.obs[keep], ref.obs[keep])
+    np.testing.assert_array_equal(out.physics.qpos[keep], ref.physics.qpos[keep])
+
+
 def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
     cfg = ppo_jax.TrainConfig(
         env="halfcheetah",

@@ -295,10 +295,10 @@ def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
 
 
 def test_native_halfcheetah_learns_to_run():
-    """400k env steps of the halfcheetah preset on the native backend (about 40 s on 2 cores)."""
-    cfg = ppo_jax.preset(
-        "halfcheetah", backend="native", total_timesteps=400_000, output_dir=None, progress=False, eval_every=0
-    )
+    """The default run on the native backend (1.2M env steps, about 45 s on 2 cores). Shorter
+    runs are a lottery: at 400k steps the deterministic policy's return swings by hundreds
+    from one chunk to the next (seeds 0, 1, 2 gave 905 to -341), so one seed proves nothing."""
+    cfg = ppo_jax.preset("halfcheetah", backend="native", output_dir=None, progress=False, eval_every=0)
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]
     assert abs(returns[0]) < 50, returns

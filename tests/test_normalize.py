@@ -25,3 +25,22 @@ def test_fresh_stats_are_identity_and_output_is_clipped():
     x = np.array([[0.5, -3.0]], np.float32)
     np.testing.assert_allclose(normalize(stats, x), x)
     np.testing.assert_allclose(normalize(stats, np.array([[50.0, -50.0]]), clip=10.0), [[10.0, -10.0]])
+
+
+def test_non_finite_observations_are_left_out():
+    """Rows with a NaN or inf anywhere do not enter the statistics; the rest do, exactly as
+    if the bad rows had never been there; a batch of nothing but bad rows changes nothing."""
+    rng = np.random.default_rng(2)
+    good = rng.normal(-2.0, 4.0, size=(50, 3)).astype(np.float32)
+    batch = good.copy()
+    batch[[3, 17, 40], [0, 2, 1]] = [np.nan, np.inf, -np.inf]
+    stats = update(update(RunningStats.create(3), good[:10]), batch)
+    kept = np.concatenate([good[:10], np.delete(good, [3, 17, 40], axis=0)]).astype(np.float64)
+    assert float(stats.count) == len(kept)
+    np.testing.assert_allclose(stats.mean, kept.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats.var, kept.var(0), rtol=1e-4)
+    same = update(stats, np.full((4, 3), np.nan, np.float32))
+    for a, b in zip((same.mean, same.m2, same.count), (stats.mean, stats.m2, stats.count), strict=True):
+        np.testing.assert_array_equal(a, b)
+    empty = update(RunningStats.create(3), np.full((2, 3), np.inf, np.float32))
+    assert float(empty.count) == 0 and np.isfinite(empty.mean).all() and np.isfinite(empty.var).all()
