@@ -1,7 +1,7 @@
 """A2C and TRPO against independent references: the A2C loss and RMSprop step by
 hand, conjugate gradient against ``numpy.linalg.solve``, the Fisher-vector product
 against the Fisher matrix built in numpy, the trust region of the line search, and
-the 2-device update against the 1-device one."""
+each algorithm's 2-device update against the 1-device one."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, PartitionSpec
 
 from ppo_jax import TrainConfig, losses
-from ppo_jax.algos import a2c, trpo
+from ppo_jax.algos import a2c, ppo, trpo
 from ppo_jax.algos.base import Context, Samples
 from ppo_jax.networks import make_networks
 from ppo_jax.normalize import RunningStats
@@ -234,32 +234,46 @@ def test_rejected_step_leaves_the_policy_unchanged():
 
 
 @pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
-@pytest.mark.parametrize("algo", ["a2c", "trpo"])
+@pytest.mark.parametrize("algo", ["ppo", "a2c", "trpo"])
 def test_update_on_two_devices_equals_one_device(algo):
-    """Each device holds half the samples; the averaged update is the whole batch's."""
-    cfg = TrainConfig(env="pointmass", algo=algo, num_envs=8, unroll_length=16)
+    """Each device holds half the samples; the averaged update is the whole batch's: the same
+    parameters and the same metrics, gradient norms included (Adam and RMSprop are nearly
+    scale-invariant, so a gradient off by a factor of the device count shows in the norms)."""
+    sizes = dict(num_minibatches=1, update_epochs=2) if algo == "ppo" else {}  # one minibatch: no shuffle
+    cfg = TrainConfig(env="pointmass", algo=algo, num_envs=8, unroll_length=16, **sizes)
     networks = make_networks(cfg, 2, -np.ones(2), np.ones(2))
     one = Context(cfg, networks, None, 1)
     two = Context(cfg, networks, AXIS, 2)
     params, stats, samples = fake_samples(one, 128, jax.random.PRNGKey(3))
-    module = {"a2c": a2c, "trpo": trpo}[algo]
+    module = {"ppo": ppo, "a2c": a2c, "trpo": trpo}[algo]
     hp = module.Hyperparams.from_config(cfg)
-    if algo == "a2c":
+    if algo in ("ppo", "a2c"):
         opt_state = module.make_learner(one).init(params)
         key = jax.random.PRNGKey(0)
-        fn = lambda ctx: (
-            lambda s: module.make_learner(ctx).update(params, opt_state, s, stats, hp, hp.learning_rate, key)[0]
-        )
+
+        def fn(ctx):
+            def update(s):
+                new, _, m = module.make_learner(ctx).update(params, opt_state, s, stats, hp, hp.learning_rate, key)
+                return new, m
+
+            return update
     else:  # the policy step (the value function's minibatches are shuffled per device)
-        fn = lambda ctx: lambda s: {"policy": module.policy_step(ctx, params["policy"], s, stats, hp)[0]}
-    expected = jax.jit(fn(one))(samples)
+        fn = lambda ctx: (
+            lambda s: ({"policy": (out := module.policy_step(ctx, params["policy"], s, stats, hp))[0]}, out[1])
+        )
+    expected, expected_metrics = jax.jit(fn(one))(samples)
     mesh = Mesh(np.array(jax.local_devices()[:2]), (AXIS,))
     split = jax.tree.map(lambda _: PartitionSpec(AXIS), samples)
-    got = jax.jit(jax.shard_map(fn(two), mesh=mesh, in_specs=(split,), out_specs=PartitionSpec(), check_vma=False))(
-        samples
-    )
+    got, got_metrics = jax.jit(
+        jax.shard_map(fn(two), mesh=mesh, in_specs=(split,), out_specs=PartitionSpec(), check_vma=False)
+    )(samples)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-6)
+    assert set(got_metrics) == set(expected_metrics)
+    norms = [k for k in expected_metrics if k.endswith("grad_norm")]
+    assert norms, expected_metrics
+    for k in expected_metrics:
+        np.testing.assert_allclose(float(got_metrics[k]), float(expected_metrics[k]), rtol=2e-4, atol=1e-6, err_msg=k)
     # ...and the update did something.
     before = jax.tree.leaves({k: params[k] for k in expected})
     assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(expected), before, strict=True))

@@ -1,6 +1,7 @@
 """The compiled trainer on the pure-JAX PointMass task: compile once, determinism,
 resume, traced hyperparameters, early stop, divergence handling, learning; the
-algorithm-agnostic parts for each of PPO, A2C and TRPO."""
+algorithm-agnostic parts for each of PPO, A2C and TRPO; behaviour log-probabilities and
+the time-limit bootstrap, on probe tasks."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs
 import ppo_jax
 from ppo_jax import TrainConfig
+from ppo_jax.normalize import update as update_stats
 from ppo_jax.trainer import make_train
 
 SMALL = dict(
@@ -206,3 +209,94 @@ def test_learning_rate_anneals_linearly_to_zero():
         lrs.extend(np.asarray(m["train/learning_rate"]))
     n = cfg.num_iterations
     np.testing.assert_allclose(lrs, 1e-3 * (1 - np.arange(n) / n), rtol=1e-5)
+
+
+def test_behaviour_log_probs_equal_the_recomputed_ones_before_the_first_update():
+    """The log-probabilities the rollout stores are those the update recomputes from the stored
+    observations and samples with the same parameters: PPO's ratio is exactly 1 before its first step."""
+    from ppo_jax.algos.base import Context
+    from ppo_jax.rollout import make_rollout
+
+    cfg = small(num_devices=1)
+    trainer = make_train(cfg)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    stats = update_stats(state.obs_stats, jax.random.normal(jax.random.PRNGKey(1), (64, 4)) * 3.0 + 1.0)
+    rollout = make_rollout(trainer.env, trainer.networks, cfg.unroll_length, cfg.normalize_observations)
+    _, tr, _ = jax.jit(rollout)(state.params["policy"], stats, state.env_state, jax.random.PRNGKey(2))
+    ctx = Context(cfg, trainer.networks, None, 1)
+
+    def recompute(params, obs, u):
+        mean, log_std = ctx.policy(params, stats, obs)
+        return trainer.networks.box.log_prob(mean, log_std, u)
+
+    flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
+    again = jax.jit(recompute)(state.params["policy"], flat(tr.obs), flat(tr.raw_action))
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(flat(tr.log_prob)))
+
+    # Inside the compiled iteration: one epoch of one minibatch measures the ratio before its step.
+    one_step = make_train(small(num_devices=1, num_minibatches=1, update_epochs=1))
+    _, m = jax.jit(one_step.iteration)(jax.jit(one_step.init)(jax.random.PRNGKey(0)))
+    assert float(m["train/ratio"]) == 1.0 and float(m["train/approx_kl"]) == 0.0
+    assert float(m["train/clip_fraction"]) == 0.0
+
+
+class Clock(envs.Env):
+    """A probe task whose trajectory does not depend on the actions: observation ``[t, 1]``
+    after ``t`` steps, reward 1 per step; terminates at step ``terminate_at`` if given."""
+
+    def __init__(self, terminate_at: int | None = None):
+        self.terminate_at = terminate_at
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    def reset(self, key: jax.Array) -> envs.State:
+        zero = jnp.zeros((), jnp.float32)
+        return envs.State(zero, jnp.array([0.0, 1.0]), zero, jnp.zeros((), bool), {}, key)
+
+    def step(self, state: envs.State, action: jax.Array) -> envs.State:
+        t = state.physics + 1.0
+        end = jnp.asarray(False) if self.terminate_at is None else t >= self.terminate_at
+        return state.replace(physics=t, obs=jnp.stack([t, 1.0]), reward=jnp.float32(1.0), terminated=end)
+
+
+def gae_loop(rewards, values, next_values, ends, terminal, gamma, lam):
+    """GAE of one environment's rollout, step by step."""
+    adv, running = np.zeros(len(rewards)), 0.0
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * (0.0 if terminal[t] else next_values[t]) - values[t]
+        running = delta if ends[t] or t == len(rewards) - 1 else delta + gamma * lam * running
+        adv[t] = running
+    return adv
+
+
+@pytest.mark.parametrize("how", ["time_limit", "termination"])
+def test_the_trainer_bootstraps_a_time_limit_from_the_final_observation(how):
+    """Episodes of 3 steps in an 8-step rollout: at a time limit the value target bootstraps from
+    V(final observation [3, 1]), not from V(reset observation [0, 1]); at a termination, from nothing."""
+    cfg = TrainConfig(
+        env="pointmass", num_envs=4, unroll_length=8, num_minibatches=1, update_epochs=1, normalize_observations=False,
+        episode_length=3 if how == "time_limit" else 100, num_devices=1, output_dir=None, progress=False,
+    )  # fmt: skip
+    trainer = make_train(cfg, task=Clock(terminate_at=None if how == "time_limit" else 3))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    _, m = jax.jit(trainer.iteration)(state)
+
+    value = lambda t: float(trainer.networks.value.apply(state.params["value"], jnp.array([[t, 1.0]]))[0])  # noqa: E731
+    clock = np.arange(8) % 3  # the observation's t before each step
+    ends = clock == 2
+    values = np.array([value(t) for t in clock])
+
+    def target(bootstrap_at_end: float) -> float:
+        nxt = np.where(ends, bootstrap_at_end, [value(t + 1) for t in clock])
+        terminal = ends & (how == "termination")
+        adv = gae_loop(np.ones(8), values, nxt, ends, terminal, cfg.gamma, cfg.gae_lambda)
+        return float(np.mean(adv + values))
+
+    final, reset = target(value(3.0)), target(value(0.0))
+    assert abs(value(3.0) - value(0.0)) > 1e-3, "the probe needs the two values to differ"
+    assert m["episode/count"] == 4 * 2
+    np.testing.assert_allclose(float(m["train/return_target_mean"]), final, rtol=1e-5)
+    if how == "time_limit":
+        assert abs(final - reset) > 100 * 1e-5 * abs(final)
