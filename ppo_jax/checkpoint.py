@@ -3,8 +3,11 @@
 The state is flattened to its leaves; zero-size leaves (an MJX ``Data`` has
 several, e.g. ``mocap_pos`` of shape ``[B, 0, 3]``) carry no data and are
 rebuilt from the template on restore, since orbax refuses to write them.
-Each save is atomic (orbax writes to a temporary directory and renames), so
-an interrupted or failed run never damages the last good checkpoint.
+Each save is atomic: orbax writes into a temporary directory and renames it
+when it is complete, so a process killed during a write (``kill -9``
+included; ``tests/test_crash.py`` does it) leaves the previous checkpoint the
+latest loadable one. Each checkpoint carries a small JSON record
+(:meth:`Checkpointer.metadata`), e.g. the device count it was saved from.
 """
 
 from __future__ import annotations
@@ -38,9 +41,17 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def save(self, step: int, state: Any) -> None:
-        self._manager.save(step, args=ocp.args.StandardSave(_payload(state)), force=True)
+    def save(self, step: int, state: Any, metadata: dict[str, Any] | None = None) -> None:
+        """Writes ``state`` (and the JSON-able ``metadata``) as checkpoint ``step``."""
+        self._manager.save(step, args=ocp.args.StandardSave(_payload(state)), force=True, custom_metadata=metadata)
         self._manager.wait_until_finished()
+
+    def metadata(self, step: int | None = None) -> dict[str, Any]:
+        """The record saved with checkpoint ``step`` (default: the latest); ``{}`` if none."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            return {}
+        return dict(self._manager.metadata(step).custom_metadata or {})
 
     def restore(self, template: Any, step: int | None = None) -> Any:
         """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s)."""

@@ -165,7 +165,10 @@ class TrainConfig:
     num_eval_envs: int = 64
     """Episodes per evaluation (one per env)."""
     checkpoint_every: int = 0
-    """Save a checkpoint every this many iterations (rounded up to a chunk; 0: only at the end)."""
+    """Save a checkpoint every this many iterations (rounded up to a chunk; 0: by time only)."""
+    checkpoint_minutes: float = 10.0
+    """Also save when this many minutes of training passed since the last save (0: never by time).
+    A run always saves at its end and when interrupted (Ctrl-C, SIGTERM)."""
     output_dir: str | None = "runs"
     """Parent of the run directory; ``None`` writes nothing (notebooks)."""
     run_name: str | None = None
@@ -174,6 +177,11 @@ class TrainConfig:
     """Run directory to continue from its latest checkpoint."""
     progress: bool = True
     """Show a progress bar."""
+    wandb: bool = False
+    """Also log to Weights & Biases (``pip install 'ppo-jax[wandb]'``; with ``WANDB_MODE=offline``
+    it logs into the run directory without a network, for ``wandb sync`` later)."""
+    wandb_project: str = "ppo_jax"
+    """The Weights & Biases project of ``--wandb``."""
 
     def __post_init__(self) -> None:
         _resolve_algorithm_defaults(self)
@@ -247,10 +255,13 @@ HOST_FIELDS = (
     "eval_every",
     "num_eval_envs",
     "checkpoint_every",
+    "checkpoint_minutes",
     "output_dir",
     "run_name",
     "resume",
     "progress",
+    "wandb",
+    "wandb_project",
 )
 
 #: The fields compiled into the program (every field neither traced nor host-side):
@@ -340,6 +351,10 @@ def _validate(c: TrainConfig) -> None:
     for name in ("eval_every", "checkpoint_every"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
+    need(
+        c.checkpoint_minutes >= 0 and math.isfinite(c.checkpoint_minutes),
+        f"checkpoint_minutes={c.checkpoint_minutes!r} must be >= 0 (0: no time-based checkpoints), e.g. 10",
+    )
     need(c.learning_rate > 0, f"learning_rate={c.learning_rate} must be > 0, e.g. 3e-4")
     need(0.0 <= c.gamma <= 1.0, f"gamma={c.gamma} must be in [0, 1], e.g. 0.99")
     need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda={c.gae_lambda} must be in [0, 1], e.g. 0.95")

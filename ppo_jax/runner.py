@@ -6,11 +6,16 @@ chunk, then turns its stacked metrics into floats for the logs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import json
 import math
+import secrets
+import signal
+import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -71,16 +76,77 @@ def deterministic_policy(trainer: Trainer, state: TrainState) -> Callable[[Any],
 # --------------------------------------------------------------------------- run directory
 
 
+class Interrupted(KeyboardInterrupt):
+    """Training was stopped by a signal (SIGINT: Ctrl-C, or SIGTERM) and saved where it was."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread, except inside
+    :meth:`deferred` (a checkpoint being written, a chunk being handed its state): there
+    they are held and raised when the block ends, so no write is cut and no state lost."""
+
+    def __init__(self) -> None:
+        self._previous: dict[int, Any] = {}
+        self._holding = False
+        self._pending: int | None = None
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self._holding:
+            self._pending = signum
+        else:
+            raise Interrupted(signum)
+
+    @contextlib.contextmanager
+    def deferred(self, reraise: bool = True) -> Iterator[None]:
+        """Holds signals during the block; raises a held one after it (with ``reraise``)."""
+        holding, self._holding = self._holding, True
+        try:
+            yield
+        finally:
+            self._holding = holding
+        if reraise and not holding and self._pending is not None:
+            signum, self._pending = self._pending, None
+            raise Interrupted(signum)
+
+
+def _writable(directory: Path, what: str) -> Path:
+    """``directory``, created if missing; raises ``ValueError`` if it cannot be written."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / ".ppo_jax_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(
+            f"cannot write the {what} {directory} ({err.strerror or err}); choose a writable --output-dir "
+            "(nothing was compiled or changed)"
+        ) from err
+    return directory
+
+
 def _new_run_dir(cfg: TrainConfig) -> Path:
     name = cfg.run_name or f"{cfg.env}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(cfg.output_dir) / name
-    if run_dir.exists() and any(run_dir.iterdir()):
+    if run_dir.is_dir() and any(run_dir.iterdir()):
         raise FileExistsError(
             f"run directory {run_dir} already holds a run; pass --resume {run_dir} to continue it, "
             f"or choose another --run-name"
         )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return run_dir
+    return _writable(run_dir, "run directory")
 
 
 def _changes(saved: TrainConfig, cfg: TrainConfig, fields: tuple[str, ...], sep: str) -> list[str]:
@@ -105,10 +171,41 @@ def check_resumable(saved: TrainConfig, cfg: TrainConfig) -> None:
         )
 
 
-class _MetricsLog:
-    """``metrics.csv`` (one row per iteration) and TensorBoard events."""
+def _start_wandb(cfg: TrainConfig, run_dir: Path) -> Any:
+    """A Weights & Biases run for ``run_dir`` (continued on resume: its id is kept in
+    ``run_dir/wandb_id``); files go under ``run_dir/wandb``."""
+    import wandb
 
-    def __init__(self, run_dir: Path, columns: list[str], resume_iteration: int | None):
+    id_file = run_dir / "wandb_id"
+    run_id = id_file.read_text().strip() if id_file.exists() else secrets.token_hex(4)
+    id_file.write_text(run_id)
+    return wandb.init(
+        project=cfg.wandb_project,
+        name=run_dir.name,
+        id=run_id,
+        resume="allow",
+        dir=str(run_dir),
+        config=json.loads(cfg.to_json()),
+    )
+
+
+def check_wandb(cfg: TrainConfig) -> None:
+    """Raises ``ValueError`` if ``cfg.wandb`` cannot log (before anything compiles)."""
+    if not cfg.wandb:
+        return
+    if cfg.output_dir is None and not cfg.resume:
+        raise ValueError("wandb=True logs beside the run directory; set output_dir (or drop --wandb)")
+    try:
+        import wandb  # noqa: F401
+    except ImportError as err:
+        raise ValueError("--wandb needs Weights & Biases: pip install 'ppo-jax[wandb]' (or drop --wandb)") from err
+
+
+class _MetricsLog:
+    """``metrics.csv`` (one row per iteration), TensorBoard events and, with ``cfg.wandb``,
+    Weights & Biases."""
+
+    def __init__(self, run_dir: Path, columns: list[str], resume_iteration: int | None, cfg: TrainConfig):
         self.path = run_dir / "metrics.csv"
         self.columns = columns
         rows: list[dict[str, str]] = []
@@ -123,15 +220,18 @@ class _MetricsLog:
         from tensorboardX import SummaryWriter
 
         self._tb = SummaryWriter(str(run_dir / "tb"))
+        self._wandb = _start_wandb(cfg, run_dir) if cfg.wandb else None
 
     def write(self, row: Mapping[str, float]) -> None:
         self._writer.writerow(
             {k: ("" if not math.isfinite(v) else repr(float(v))) if isinstance(v, float) else v for k, v in row.items()}
         )
         step = int(row["env_steps"])
-        for k, v in row.items():
-            if "/" in k and isinstance(v, float) and math.isfinite(v):
-                self._tb.add_scalar(k, v, step)
+        scalars = {k: v for k, v in row.items() if "/" in k and isinstance(v, float) and math.isfinite(v)}
+        for k, v in scalars.items():
+            self._tb.add_scalar(k, v, step)
+        if self._wandb is not None:
+            self._wandb.log({**scalars, "iteration": row["iteration"], "wall_s": row["wall_s"]}, step=step)
 
     def flush(self) -> None:
         self._file.flush()
@@ -140,6 +240,8 @@ class _MetricsLog:
     def close(self) -> None:
         self._file.close()
         self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()
 
 
 def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
@@ -185,13 +287,26 @@ def _open_run_dir(cfg: TrainConfig) -> tuple[Path | None, TrainConfig | None]:
         )
     saved = TrainConfig.load(resume_dir / "config.json")
     check_resumable(saved, cfg)
-    return resume_dir, saved
+    return _writable(resume_dir, "resumed run directory"), saved
 
 
 def _restore(trainer: Trainer, checkpointer: Checkpointer) -> TrainState:
     """The latest checkpoint, with the config's traced settings (their new values apply)."""
     state = checkpointer.restore(trainer.state_shape)
     return state.replace(hparams=type(state.hparams).from_config(trainer.config))
+
+
+def _device_change(saved: Mapping[str, Any], trainer: Trainer) -> str | None:
+    """What resuming on another device count changes (``None`` if the count is the same,
+    or the checkpoint does not record it)."""
+    before, now = saved.get("num_devices"), len(trainer.devices)
+    if before is None or before == now:
+        return None
+    return (
+        f"the checkpoint was saved from {before} device(s) and the run goes on with {now}: each device "
+        "draws its own actions and minibatches, so from here the random streams differ from those of "
+        f"an uninterrupted run (the algorithm does not); pass --num-devices {before} to continue it bit for bit"
+    )
 
 
 class _Evaluator:
@@ -269,6 +384,60 @@ def _progress_bar(cfg: TrainConfig, chunks: int) -> Any:
     return tqdm(total=chunks * cfg.steps_per_chunk, unit="step", unit_scale=True, dynamic_ncols=True, desc=cfg.env)
 
 
+def _progress_fields(
+    rate: float, episode_return: float, metrics: Mapping[str, np.ndarray], evals: list[dict[str, float]]
+) -> dict[str, str]:
+    """The progress bar's fields: speed, the last training episode's return (until one has
+    ended, the mean reward per step so far) and the latest evaluation."""
+    fields = {"steps/s": f"{rate:,.0f}"}
+    if math.isfinite(episode_return):
+        fields["return"] = f"{episode_return:.1f}"
+    else:
+        fields["episodes"] = "none ended yet"
+        fields["reward/step"] = f"{float(np.asarray(metrics['rollout/reward'])[-1]):.3f}"
+    if evals:
+        fields["eval"] = f"{evals[-1]['eval/return']:.1f}"
+    return fields
+
+
+class _Saves:
+    """When checkpoints are due (every ``checkpoint_every`` iterations, every
+    ``checkpoint_minutes``), writing them with the device count, and the last one written."""
+
+    def __init__(self, cfg: TrainConfig, checkpointer: Checkpointer | None, num_devices: int, last: int):
+        self.cfg, self.checkpointer, self.num_devices = cfg, checkpointer, num_devices
+        self.last = last  # iteration of the last checkpoint (-1: none)
+        self._time = time.perf_counter()
+
+    def due(self, iteration: int) -> bool:
+        every, minutes = self.cfg.checkpoint_every, self.cfg.checkpoint_minutes
+        by_count = bool(every) and iteration // every > max(self.last, 0) // every
+        by_time = bool(minutes) and time.perf_counter() - self._time >= 60.0 * minutes
+        return by_count or by_time
+
+    def save(self, state: TrainState) -> None:
+        if self.checkpointer is not None:
+            self.checkpointer.save(int(state.iteration), state, {"num_devices": self.num_devices})
+            self.last = int(state.iteration)
+        self._time = time.perf_counter()
+
+    def on_interrupt(self, state: TrainState, err: BaseException, run_dir: Path | None) -> str:
+        """Saves ``state`` if it is whole and finite; says what was kept."""
+        why = f"interrupted by {err.args[0]}" if isinstance(err, Interrupted) else "interrupted"
+        if self.checkpointer is None:
+            return f"{why}: nothing saved (no output directory)"
+        leaves = jax.tree.leaves(state)
+        whole = not any(getattr(x, "is_deleted", lambda: False)() for x in leaves)
+        if whole:
+            jax.block_until_ready(state)
+        if whole and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
+            if int(state.iteration) != self.last:
+                self.save(state)
+            return f"{why}: saved iteration {int(state.iteration)}; continue with --resume {run_dir}"
+        kept = f"the last checkpoint (iteration {self.last}) is kept" if self.last >= 0 else "nothing was saved"
+        return f"{why}: {kept}; continue with --resume {run_dir}"
+
+
 def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
     """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
 
@@ -276,6 +445,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     with the chunk's last iteration's metrics (``train/``, ``episode/``,
     ``env/`` prefixes) and, when one ran, the evaluation (``eval/``).
     """
+    check_wandb(cfg)
     run_dir, saved = _open_run_dir(cfg)
     resuming = saved is not None
     trainer = make_train(cfg)
@@ -293,6 +463,9 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             f"resumed {run_dir} at iteration {it} ({it * cfg.batch_size:,} env steps)"
             + (f"; new values: {', '.join(changed)}" if changed else "")
         )
+        devices = _device_change(checkpointer.metadata(), trainer)
+        if devices:
+            log(f"note: {devices}")
     else:
         state = jax.jit(trainer.init)(init_key)
     state = trainer.place(state)  # the env batch split over trainer.devices
@@ -316,7 +489,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     start_iteration = int(state.iteration)
     metric_names = sorted(chunk.out_info[1])
     columns = ["iteration", "env_steps", "wall_s", *metric_names, *EVAL_COLUMNS]
-    logger = _MetricsLog(run_dir, columns, start_iteration if resuming else None) if run_dir is not None else None
+    logger = _MetricsLog(run_dir, columns, start_iteration if resuming else None, cfg) if run_dir is not None else None
     history = _History(columns, logger)
     remaining = max(0, math.ceil((cfg.num_iterations - start_iteration) / cfg.iterations_per_chunk))
     evals = [evaluator(state)] if remaining else []
@@ -330,66 +503,53 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     # ---- the loop: a chunk, its checks, its evaluation, its rows, a checkpoint when due
     bar = _progress_bar(cfg, remaining)
     wall0 = time.perf_counter()
-    last_saved = start_iteration if resuming else -1
+    saves = _Saves(cfg, checkpointer, len(trainer.devices), start_iteration if resuming else -1)
     last_episode_return = math.nan
 
-    def save(st: TrainState) -> None:
-        if checkpointer is not None:
-            checkpointer.save(int(st.iteration), st)
-
-    try:
-        for c in range(remaining):
-            it0 = int(state.iteration)
-            state, metrics = chunk(state)
-            metrics = jax.device_get(metrics)
-            problem = _finite_check(metrics, it0)
-            if problem:
-                raise _diverged(problem, checkpointer, last_saved)
-            is_last = c == remaining - 1
-            ev = evaluator(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
-            if ev:
-                evals.append(ev)
-            wall = time.perf_counter() - wall0
-            for row in _chunk_rows(metrics, it0, cfg, wall, ev):
-                history.record(row)
-            if logger is not None:
-                logger.flush()
-            finished = np.asarray(metrics["episode/count"]) > 0
-            if finished.any():
-                last_episode_return = float(np.asarray(metrics["episode/return"])[finished][-1])
-            iteration = int(state.iteration)
-            if (
-                cfg.checkpoint_every
-                and (iteration // cfg.checkpoint_every) > (max(last_saved, 0) // cfg.checkpoint_every)
-                and not is_last
-            ):
-                save(state)
-                last_saved = iteration
+    with _Signals() as signals:
+        try:
+            for c in range(remaining):
+                with signals.deferred():  # a signal stops the run between chunks, with its rows logged
+                    it0 = int(state.iteration)
+                    state, metrics = chunk(state)  # donates its input: a signal must not land in between
+                    metrics = jax.device_get(metrics)
+                    problem = _finite_check(metrics, it0)
+                    if problem:
+                        raise _diverged(problem, checkpointer, saves.last)
+                    is_last = c == remaining - 1
+                    ev = evaluator(state) if is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0) else {}
+                    if ev:
+                        evals.append(ev)
+                    wall = time.perf_counter() - wall0
+                    for row in _chunk_rows(metrics, it0, cfg, wall, ev):
+                        history.record(row)
+                    if logger is not None:
+                        logger.flush()
+                    finished = np.asarray(metrics["episode/count"]) > 0
+                    if finished.any():
+                        last_episode_return = float(np.asarray(metrics["episode/return"])[finished][-1])
+                    iteration = int(state.iteration)
+                    if not is_last and saves.due(iteration):
+                        saves.save(state)
+                    if bar is not None:
+                        bar.update(cfg.steps_per_chunk)
+                        rate = (iteration - start_iteration) * cfg.batch_size / max(wall, 1e-9)
+                        bar.set_postfix(_progress_fields(rate, last_episode_return, metrics, evals), refresh=False)
+                    if progress_fn is not None:
+                        progress_fn(iteration * cfg.batch_size, {**{k: float(v[-1]) for k, v in metrics.items()}, **ev})
+            with signals.deferred():
+                saves.save(state)
+        except KeyboardInterrupt as err:
+            with signals.deferred(reraise=False):  # a second Ctrl-C or SIGTERM does not cut the save
+                log("\n" + saves.on_interrupt(state, err, run_dir))
+            raise
+        finally:
             if bar is not None:
-                bar.update(cfg.steps_per_chunk)
-                post = {
-                    "steps/s": f"{(iteration - start_iteration) * cfg.batch_size / max(wall, 1e-9):,.0f}",
-                    "return": f"{last_episode_return:.1f}",
-                }
-                if ev:
-                    post["eval"] = f"{ev['eval/return']:.1f}"
-                bar.set_postfix(post, refresh=False)
-            if progress_fn is not None:
-                progress_fn(iteration * cfg.batch_size, {**{k: float(v[-1]) for k, v in metrics.items()}, **ev})
-        save(state)
-    except KeyboardInterrupt:
-        jax.block_until_ready(state)
-        if all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
-            save(state)
-            log(f"\ninterrupted: saved iteration {int(state.iteration)}; continue with --resume {run_dir}")
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        if logger is not None:
-            logger.close()
-        if checkpointer is not None:
-            checkpointer.close()
+                bar.close()
+            if logger is not None:
+                logger.close()
+            if checkpointer is not None:
+                checkpointer.close()
 
     wall = time.perf_counter() - wall0
     steps = (int(state.iteration) - start_iteration) * cfg.batch_size
@@ -421,4 +581,4 @@ def load(run_dir: str | Path) -> TrainResult:
     return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state))
 
 
-__all__ = ["CheckpointError", "TrainResult", "TrainingDiverged", "load", "read_metrics", "run"]
+__all__ = ["CheckpointError", "Interrupted", "TrainResult", "TrainingDiverged", "load", "read_metrics", "run"]

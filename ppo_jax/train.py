@@ -88,17 +88,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TrainingDiverged as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as err:  # saved; the runner said where (128 + the signal, as a shell reports it)
+        return 128 + getattr(err, "signum", 2)
     if result.run_dir is not None:
         print(f"run directory: {result.run_dir}")
     return 0
 
 
-def _train(config, progress_fn=None):
+def _train(config, progress_fn=None, *, log=print):
     from ppo_jax.runner import run
 
-    return run(config, progress_fn)
+    return run(config, progress_fn, log=log)
 
 
 if __name__ == "__main__":

@@ -112,3 +112,29 @@ def test_trpo_from_the_command_line_takes_its_preset_and_resumes(tmp_path, subpr
     assert np.all(m["train/kl"][3:] <= 0.005)
     out = cli(["--resume", str(tmp_path / "t"), "--algo", "ppo"], subprocess_env)
     assert out.returncode == 2 and "--algo ppo differs from the resumed run's algo 'trpo'" in out.stderr
+
+
+def test_wandb_offline_logs_every_row_into_the_run_directory(tmp_path, subprocess_env):
+    """``--wandb`` with ``WANDB_MODE=offline``: no network, a run file under RUN_DIR/wandb holding
+    the same rows as metrics.csv (checked on the final evaluation's value and the metric names)."""
+    env = {**subprocess_env, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    args = [*TINY, "--total-timesteps", "256", "--output-dir", str(tmp_path), "--run-name", "wb", "--wandb", "True"]
+    out = cli(args, env)
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "wb"
+    files = list((run / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(files) == 1, list((run / "wandb").iterdir())
+    logged = files[0].read_bytes()
+    m = read_metrics(run)
+    assert repr(float(m["eval/return"][-1])).encode() in logged
+    for k in m:
+        if k.startswith(("train/", "eval/", "episode/")) and np.isfinite(m[k]).any():  # NaN: nothing to log
+            assert k.encode() in logged, k
+    assert (run / "wandb_id").read_text().strip() in files[0].name
+
+
+def test_wandb_needs_a_run_directory():
+    import ppo_jax
+
+    with pytest.raises(ValueError, match="wandb=True logs beside the run directory"):
+        ppo_jax.train(ppo_jax.TrainConfig(env="pointmass", output_dir=None, wandb=True, progress=False))
