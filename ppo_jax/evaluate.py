@@ -1,4 +1,4 @@
-"""Scoring a trained policy: ``python -m ppo_jax.evaluate RUN_DIR [--episodes 10] [--backend gymnasium|mjx|native] [--seed S]``.
+"""Scoring a trained policy: ``python -m ppo_jax.evaluate RUN_DIR [--episodes 10] [--backend gymnasium|mjx|native] [--seed S] [--video out.mp4]``.
 
 ``--backend gymnasium`` (the default) plays the run's deterministic policy,
 observation normaliser included, in Gymnasium itself
@@ -6,6 +6,13 @@ observation normaliser included, in Gymnasium itself
 returns compare with published tables. ``--backend mjx`` and ``--backend native``
 play it in our task on that physics backend (whichever the run trained on), as
 the training run's evaluations do.
+
+``--video out.mp4`` (or ``.gif``) also renders ``--video-episodes`` episodes
+(default 1) of the policy in Gymnasium, headless (:mod:`ppo_jax.video`), and
+prints their returns; the scoring is unchanged (``--episodes`` episodes on
+``--backend``, printed and written to ``--json`` as without ``--video``). The
+rendered episodes use the reset seeds ``--seed, --seed+1, ...``, as the
+Gymnasium scoring does, so they are its first episodes, with the same returns.
 """
 
 from __future__ import annotations
@@ -83,18 +90,29 @@ def make_gymnasium_env(cfg: Any) -> Any:
 
 
 def play_gymnasium(
-    policy: Callable[[np.ndarray], np.ndarray], env: Any, episodes: int, seed: int
+    policy: Callable[[np.ndarray], np.ndarray],
+    env: Any,
+    episodes: int,
+    seed: int,
+    observe: Callable[[int, int], None] | None = None,
+    max_steps: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Runs ``episodes`` episodes (reset seeds ``seed, seed+1, ...``) until termination or truncation."""
+    """Runs ``episodes`` episodes (reset seeds ``seed, seed+1, ...``) until termination or
+    truncation, or after ``max_steps`` steps. ``observe(episode, step)``, if given, is
+    called after each reset (``step`` 0) and after each step (e.g. to render a frame)."""
     returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         total, steps, done = 0.0, 0, False
+        if observe is not None:
+            observe(i, 0)
         while not done:
             obs, reward, terminated, truncated, _ = env.step(policy(np.asarray(obs, np.float32)).astype(np.float64))
             total += float(reward)
             steps += 1
-            done = terminated or truncated
+            done = terminated or truncated or (max_steps is not None and steps >= max_steps)
+            if observe is not None:
+                observe(i, steps)
         returns.append(total)
         lengths.append(steps)
     return np.array(returns), np.array(lengths)
@@ -157,10 +175,43 @@ class EvalArgs:
     """Seed of the first episode's reset (episode i uses seed + i)."""
     json: str | None = None
     """Also write the report as JSON to this path."""
+    video: str | None = None
+    """Also render the policy, played in Gymnasium, to this .mp4 (h264) or .gif file (headless: see ppo_jax.video)."""
+    video_episodes: int = 1
+    """Episodes in the video (reset seeds seed, seed+1, ...)."""
+    video_width: int = 640
+    """Video frame width in pixels."""
+    video_height: int = 480
+    """Video frame height in pixels."""
+    video_max_steps: int | None = None
+    """End each video episode after this many steps (default: at termination or the run's time limit)."""
+
+
+def _render_video(args: EvalArgs) -> Any:
+    """Writes ``--video`` and prints its summary; returns the loaded run, to score it without loading it again."""
+    from ppo_jax import video
+    from ppo_jax.config import TrainConfig
+    from ppo_jax.runner import load
+
+    video.gl_backend()  # a MUJOCO_GL that cannot render fails here, before importing mujoco
+    video.check_task(TrainConfig.load(Path(args.run_dir) / "config.json").env)  # before the slower load
+    run = load(args.run_dir)
+    report = video.render(
+        run,
+        args.video,
+        episodes=args.video_episodes,
+        width=args.video_width,
+        height=args.video_height,
+        seed=args.seed,
+        max_steps=args.video_max_steps,
+    )
+    print(report.summary(), flush=True)
+    return run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from ppo_jax.checkpoint import CheckpointError
+    from ppo_jax.video import VideoError
 
     args = tyro.cli(
         EvalArgs,
@@ -170,8 +221,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if not (Path(args.run_dir) / "config.json").exists():
             raise FileNotFoundError(f"{args.run_dir} is not a run directory (config.json is missing)")
-        report = evaluate(args.run_dir, args.episodes, args.backend, args.seed)
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        # The video first: a missing OpenGL backend or ffmpeg fails before the scoring runs.
+        run = _render_video(args) if args.video else args.run_dir
+        report = evaluate(run, args.episodes, args.backend, args.seed)
+    except (ValueError, FileNotFoundError, CheckpointError, VideoError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(report.summary())
