@@ -46,13 +46,14 @@ if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""
 
 
 def __getattr__(name: str):
-    """``ppo_jax.evaluate``, the scoring function, is the module of that name (for
-    ``python -m ppo_jax.evaluate``), callable as the function (ppo_jax/_modules.py);
-    imported on first use, so that ``python -m`` runs it only once."""
-    if name == "evaluate":
+    """The command modules ``ppo_jax.evaluate`` (scoring), ``ppo_jax.export`` (the
+    policy as a jax.export artefact) and ``ppo_jax.plot``: each is the module of that
+    name (for ``python -m ppo_jax.NAME``), callable as its function
+    (ppo_jax/_modules.py); imported on first use, so that ``python -m`` runs it only once."""
+    if name in ("evaluate", "export", "plot"):
         import importlib
 
-        return importlib.import_module("ppo_jax.evaluate")
+        return importlib.import_module(f"ppo_jax.{name}")
     raise AttributeError(f"module 'ppo_jax' has no attribute {name!r}")
 
 
@@ -77,6 +78,7 @@ __all__ = [
     "TrainingDiverged",
     "algos",
     "evaluate",
+    "export",
     "gae",
     "load",
     "losses",
