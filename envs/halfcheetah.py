@@ -5,7 +5,7 @@ Same model file (``half_cheetah.xml``), frame skip 5, observation
 ctrl_cost_weight * |action|^2``, no termination, reset noise uniform on qpos
 and Gaussian on qvel. The native backend runs the file's solver (Newton 100 / 50)
 and is Gymnasium's step exactly; MJX runs Newton with 4 / 8 (line-search)
-iterations by default (the same steps to 1.4e-4, 4x faster; README, Solver
+iterations by default (the same steps to 1.4e-4, 4x faster; docs/ARCHITECTURE.md, Solver
 settings), in float32.
 """
 

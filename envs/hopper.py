@@ -7,7 +7,7 @@ unhealthy (state, z and angle ranges, strict inequalities), reset noise
 uniform on qpos and qvel. The native backend runs the file's solver (Newton
 100 / 50) and is Gymnasium's step exactly; MJX runs Newton with 4 / 8
 (line-search) iterations by default (the same steps to 5e-6, 3x faster;
-README, Solver settings), in float32.
+docs/ARCHITECTURE.md, Solver settings), in float32.
 """
 
 from __future__ import annotations

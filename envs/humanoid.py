@@ -10,7 +10,7 @@ but not at reset, so the reset observation has zeros there.
 The native backend runs the files' own solver (PGS, 50 iterations) and is
 Gymnasium's step exactly. MJX does not implement PGS, so it runs Newton with
 4 / 8 (line-search) iterations for Humanoid, 10 / 20 for HumanoidStandup, whose
-many floor contacts need more (README, Solver settings), in float32; contact
+many floor contacts need more (docs/ARCHITECTURE.md, Solver settings), in float32; contact
 forces, hence ``cfrc_ext`` and the contact/impact cost, depend on the solver and
 differ most from Gymnasium's there.
 Gymnasium's HumanoidStandup code ignores ``uph_cost_weight``; here it scales

@@ -36,7 +36,7 @@ The models are Gymnasium's own MJCF files, read from the installed
 own solver settings (Newton 100 / 50; PGS 50 for the humanoids) unless told
 otherwise; MJX cannot run PGS and is slow at the file's settings, so each task
 declares its MJX settings (:attr:`MujocoEnv.mjx_solver`, chosen by measurement:
-README, Solver settings).
+docs/ARCHITECTURE.md, Solver settings).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ reward ``-reward_dist_weight * |fingertip - target| - reward_control_weight *
 the same distribution as Gymnasium's rejection sampling, drawn in closed form.
 The native backend runs the file's solver (Newton 100 / 50) and is Gymnasium's
 step exactly; MJX runs Newton with 2 / 4 (line-search) iterations by default
-(the same steps to 1e-6, 2x faster; README, Solver settings), in float32.
+(the same steps to 1e-6, 2x faster; docs/ARCHITECTURE.md, Solver settings), in float32.
 """
 
 from __future__ import annotations

@@ -404,7 +404,7 @@ def _validate(c: TrainConfig) -> None:
     )
 
 
-#: PPO's per-task settings that train well on a 2-core CPU (see README, Results).
+#: PPO's per-task settings that train well on a 2-core CPU (see docs/RESULTS.md).
 _PPO_PRESETS: dict[str, dict[str, Any]] = {
     "pointmass": dict(
         total_timesteps=200_000,
