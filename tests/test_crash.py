@@ -17,35 +17,16 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from test_cli import TINY
 
 import ppo_jax
 from ppo_jax import TrainConfig
 from ppo_jax.checkpoint import Checkpointer
 from ppo_jax.runner import read_metrics
 
-#: A pointmass run whose chunks take milliseconds: it is still training when it is stopped.
-ARGS = [
-    "--env",
-    "pointmass",
-    "--num-envs",
-    "8",
-    "--unroll-length",
-    "8",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "1",
-    "--iterations-per-chunk",
-    "2",
-    "--num-eval-envs",
-    "4",
-    "--eval-every",
-    "0",
-    "--checkpoint-minutes",
-    "0",
-    "--progress",
-    "False",
-]
+#: test_cli's tiny pointmass run, whose chunks take milliseconds: it is still training when it is
+#: stopped; checkpoints by iteration only.
+ARGS = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0"]
 BATCH = 64  # 8 envs x 8 steps
 ENDLESS = ["--total-timesteps", str(10**9)]
 

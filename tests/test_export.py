@@ -13,6 +13,8 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from test_evaluate import TINY  # its halfcheetah shapes: the chunk comes from the compilation cache
+from test_trainer import SMALL as TRAINER_SMALL
 
 import ppo_jax
 from ppo_jax import CheckpointError, TrainConfig
@@ -20,27 +22,7 @@ from ppo_jax.runner import deterministic_policy
 from ppo_jax.trainer import make_train
 
 # test_trainer's SMALL shapes (the compiled chunk is shared through the compilation cache), 4 chunks.
-SMALL = dict(
-    env="pointmass",
-    num_envs=16,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=3,
-    num_eval_envs=8,
-    progress=False,
-    total_timesteps=16 * 8 * 3 * 4,
-)
-# test_evaluate's halfcheetah shapes (TINY there), so the compiled chunk comes from the compilation cache.
-TINY = dict(
-    num_envs=8,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=2,
-    total_timesteps=1,
-    progress=False,
-)
+SMALL = {**TRAINER_SMALL, "total_timesteps": 16 * 8 * 3 * 4}
 BATCHES = (1, 7, 64)
 TIGHT = dict(rtol=1e-6, atol=1e-6)
 
@@ -67,7 +49,7 @@ print(json.dumps([m for m in ("ppo_jax", "envs", "flax", "optax", "mujoco") if m
 @pytest.fixture(scope="module")
 def pointmass_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    return ppo_jax.train(TrainConfig(**SMALL, output_dir=str(out), run_name="pm"))
+    return ppo_jax.train(TrainConfig(**{**SMALL, "output_dir": str(out), "run_name": "pm"}))
 
 
 @pytest.fixture(scope="module")

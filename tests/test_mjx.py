@@ -52,7 +52,9 @@ def test_reset_without_forward_steps_as_with_it(name, compiled_task):
     ref0 = s0.replace(physics=forward(s0.physics))
     assert np.any(ref0.physics.xpos) and np.any(ref0.physics.qfrc_bias)
     np.testing.assert_array_equal(jax.vmap(env._get_obs)(ref0.physics), s0.obs)
-    jax.tree.map(np.testing.assert_array_equal, jax.vmap(env._reset_metrics)(ref0.physics), dict(s0.metrics))
+    metrics = dict(s0.metrics)
+    np.testing.assert_array_equal(metrics.pop("physics_resets"), 0.0)  # the backend's count, not the task's
+    jax.tree.map(np.testing.assert_array_equal, jax.vmap(env._reset_metrics)(ref0.physics), metrics)
 
     action = jax.random.uniform(jax.random.PRNGKey(4), (n, env.action_size), minval=-1.0, maxval=1.0)
     s1, ref1 = task.step(s0, action), task.step(ref0, action)  # the same compiled step

@@ -10,20 +10,10 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
+from test_evaluate import TINY  # its halfcheetah shapes: the chunk comes from the compilation cache
 
 import ppo_jax
 from ppo_jax import TrainConfig, video
-
-# The shapes of test_evaluate's halfcheetah run, so the compiled chunk is shared through the compilation cache.
-TINY = dict(
-    num_envs=8,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=2,
-    total_timesteps=1,
-    progress=False,
-)
 
 needs_gl = pytest.mark.skipif(
     not (
