@@ -294,8 +294,10 @@ def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
         assert (report.lengths <= 50).all() and (report.lengths >= 1).all(), backend
 
 
+@pytest.mark.slow
 def test_native_halfcheetah_learns_to_run():
-    """The default run on the native backend (1.2M env steps, about 45 s on 2 cores). Shorter
+    """The default run on the native backend (1.2M env steps, about 45 s on 2 cores; the suite's
+    learning checks are the pointmass ones, in seconds). Shorter
     runs are a lottery: at 400k steps the deterministic policy's return swings by hundreds
     from one chunk to the next (seeds 0, 1, 2 gave 905 to -341), so one seed proves nothing."""
     cfg = ppo_jax.preset("halfcheetah", backend="native", output_dir=None, progress=False, eval_every=0)
@@ -306,24 +308,25 @@ def test_native_halfcheetah_learns_to_run():
     assert np.all(result.metrics["env/physics_resets"][1:] == 0)
 
 
+#: Two iterations of a few envs on the native backend (test_video shares the shapes).
+NATIVE_TINY = dict(
+    backend="native",
+    num_envs=8,
+    unroll_length=4,
+    num_minibatches=2,
+    update_epochs=1,
+    iterations_per_chunk=2,
+    total_timesteps=64,
+    num_eval_envs=2,
+    episode_length=20,
+    progress=False,
+)
+
+
 @pytest.mark.parametrize("name", TASKS)
 def test_every_task_trains_and_scores_on_native(name, tmp_path):
     """A few iterations of every task on the native backend, then scoring it in Gymnasium."""
-    cfg = ppo_jax.TrainConfig(
-        env=name,
-        backend="native",
-        num_envs=8,
-        unroll_length=4,
-        num_minibatches=2,
-        update_epochs=1,
-        iterations_per_chunk=2,
-        total_timesteps=64,
-        num_eval_envs=2,
-        episode_length=20,
-        progress=False,
-        output_dir=str(tmp_path),
-        run_name="r",
-    )
+    cfg = ppo_jax.TrainConfig(env=name, output_dir=str(tmp_path), run_name="r", **NATIVE_TINY)
     result = ppo_jax.train(cfg)
     assert int(result.state.iteration) == 2
     for k, v in result.metrics.items():

@@ -10,7 +10,8 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from test_evaluate import TINY  # its halfcheetah shapes: the chunk comes from the compilation cache
+from test_evaluate import TINY  # tiny sizes, for a config of the refused pure-JAX task
+from test_native import NATIVE_TINY
 
 import ppo_jax
 from ppo_jax import TrainConfig, video
@@ -28,9 +29,11 @@ needs_gl = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def cheetah_run(tmp_path_factory):
-    """A barely trained halfcheetah run: 20-step episodes in Gymnasium (its time limit)."""
+    """A barely trained halfcheetah run: 20-step episodes in Gymnasium (its time limit). On the
+    native backend, in test_native's shapes, so its chunk comes from the compilation cache
+    (the video plays in Gymnasium whatever the run trained on)."""
     out = tmp_path_factory.mktemp("runs")
-    cfg = TrainConfig(env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(out), run_name="hc", **TINY)
+    cfg = TrainConfig(**{**NATIVE_TINY, "env": "halfcheetah", "output_dir": str(out), "run_name": "hc"})
     return ppo_jax.train(cfg)
 
 
