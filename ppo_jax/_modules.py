@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import sys
 import types
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def make_callable(module_name: str, fn: Callable[..., Any]) -> None:
@@ -20,3 +22,16 @@ def make_callable(module_name: str, fn: Callable[..., Any]) -> None:
         __call__ = staticmethod(fn)
 
     sys.modules[module_name].__class__ = CallableModule
+
+
+def parse_command(args_class: type[T], argv: Sequence[str] | None) -> T:
+    """The arguments of a ``python -m ppo_jax.NAME`` command (``evaluate``, ``export``,
+    ``plot``) from ``argv`` (default ``sys.argv[1:]``): flags spelled as the fields are,
+    positional arguments required."""
+    import tyro
+
+    return tyro.cli(
+        args_class,
+        args=list(sys.argv[1:] if argv is None else argv),
+        config=(tyro.conf.FlagConversionOff, tyro.conf.PositionalRequiredArgs),
+    )

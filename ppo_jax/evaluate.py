@@ -28,7 +28,7 @@ import numpy as np
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import make_callable
+from ppo_jax._modules import make_callable, parse_command
 
 Scorer = Literal["gymnasium", "mjx", "native"]  # where a policy is scored
 
@@ -128,7 +128,6 @@ def evaluate(run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymna
 
     import envs
     from ppo_jax.evaluation import make_evaluator
-    from ppo_jax.networks import make_networks
     from ppo_jax.runner import load
 
     if backend not in ("gymnasium", *envs.BACKENDS):
@@ -153,8 +152,7 @@ def evaluate(run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymna
         else {k: v for k, v in cfg.env_kwargs.items() if k not in envs.PHYSICS_OPTIONS}
     )
     task = envs.make(cfg.env, backend=backend, **kwargs)
-    networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
-    evaluator = make_evaluator(task, networks, episodes, cfg.normalize_observations, cfg.episode_length)
+    evaluator = make_evaluator(task, result.networks, episodes, cfg.normalize_observations, cfg.episode_length)
     res = jax.device_get(
         jax.jit(evaluator)(result.state.params["policy"], result.state.obs_stats, jax.random.PRNGKey(seed))
     )
@@ -213,11 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ppo_jax.checkpoint import CheckpointError
     from ppo_jax.video import VideoError
 
-    args = tyro.cli(
-        EvalArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        config=(tyro.conf.FlagConversionOff, tyro.conf.PositionalRequiredArgs),
-    )
+    args = parse_command(EvalArgs, argv)
     try:
         if not (Path(args.run_dir) / "config.json").exists():
             raise FileNotFoundError(f"{args.run_dir} is not a run directory (config.json is missing)")

@@ -35,7 +35,7 @@ import numpy as np
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import make_callable
+from ppo_jax._modules import make_callable, parse_command
 
 #: The artefact's file name in the run directory when no path is given.
 DEFAULT_NAME = "policy.jax"
@@ -79,23 +79,14 @@ def check_platforms(platforms: Sequence[str]) -> None:
         raise ValueError(f"platforms={platforms!r}: choose one or more of {', '.join(PLATFORMS)}")
 
 
-def _task_and_networks(cfg: Any) -> tuple[Any, Any]:
-    """The run's task (for its action box) and networks, built from its config."""
-    import envs
-    from ppo_jax.networks import make_networks
-
-    task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)
-    return task, make_networks(cfg, task.action_size, task.action_low, task.action_high)
-
-
-def policy_function(result: Any, networks: Any) -> Callable[[Any], Any]:
+def policy_function(result: Any) -> Callable[[Any], Any]:
     """``fn(obs[N, obs_size]) -> action[N, action_size]`` with the run's final
     parameters and normaliser closed over as host constants."""
     import jax
 
     from ppo_jax.evaluation import make_policy
 
-    apply = make_policy(networks, result.config.normalize_observations)
+    apply = make_policy(result.networks, result.config.normalize_observations)
     params, stats = jax.device_get((result.state.params["policy"], result.state.obs_stats))
     return lambda obs: apply(params, stats, obs)
 
@@ -112,11 +103,11 @@ def export_policy(result: Any, platforms: Sequence[str] = DEFAULT_PLATFORMS) -> 
 
     check_platforms(platforms)
     cfg = result.config
-    task, networks = _task_and_networks(cfg)
-    obs_size = int(np.shape(result.state.obs_stats.mean)[-1])
+    box = result.networks.box
+    obs_size, action_size = int(np.shape(result.state.obs_stats.mean)[-1]), int(np.shape(box.low)[-1])
     spec = jax.ShapeDtypeStruct(jax.export.symbolic_shape(f"N, {obs_size}"), jnp.float32)
     try:
-        exported = jax.export.export(jax.jit(policy_function(result, networks)), platforms=tuple(platforms))(spec)
+        exported = jax.export.export(jax.jit(policy_function(result)), platforms=tuple(platforms))(spec)
     except (ValueError, NotImplementedError) as err:
         raise ValueError(f"cannot export for platforms {tuple(platforms)}: {err}") from err
     meta = {
@@ -124,11 +115,11 @@ def export_policy(result: Any, platforms: Sequence[str] = DEFAULT_PLATFORMS) -> 
         "task": cfg.env,
         "gymnasium_id": envs.GYMNASIUM_IDS.get(cfg.env),
         "obs_size": obs_size,
-        "action_size": int(task.action_size),
-        "action_low": np.asarray(task.action_low, np.float32).tolist(),
-        "action_high": np.asarray(task.action_high, np.float32).tolist(),
+        "action_size": action_size,
+        "action_low": np.asarray(box.low, np.float32).tolist(),
+        "action_high": np.asarray(box.high, np.float32).tolist(),
         "input": {"shape": ["N", obs_size], "dtype": "float32"},
-        "output": {"shape": ["N", int(task.action_size)], "dtype": "float32"},
+        "output": {"shape": ["N", action_size], "dtype": "float32"},
         "platforms": list(exported.platforms),
         "algorithm": cfg.algo,
         "env_steps": int(result.env_steps),
@@ -220,11 +211,7 @@ class ExportArgs:
 def main(argv: Sequence[str] | None = None) -> int:
     from ppo_jax.checkpoint import CheckpointError
 
-    args = tyro.cli(
-        ExportArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        config=(tyro.conf.FlagConversionOff, tyro.conf.PositionalRequiredArgs),
-    )
+    args = parse_command(ExportArgs, argv)
     try:
         path = export(args.run_dir, args.output, args.platforms)
     except (ValueError, OSError, ImportError, CheckpointError) as err:

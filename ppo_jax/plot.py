@@ -29,7 +29,7 @@ import numpy as np
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import make_callable
+from ppo_jax._modules import make_callable, parse_command
 from ppo_jax.config import TrainConfig
 
 DEFAULT_METRIC = "eval/return"
@@ -391,11 +391,7 @@ class PlotArgs:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = tyro.cli(
-        PlotArgs,
-        args=list(sys.argv[1:] if argv is None else argv),
-        config=(tyro.conf.FlagConversionOff, tyro.conf.PositionalRequiredArgs),
-    )
+    args = parse_command(PlotArgs, argv)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -26,6 +26,7 @@ import numpy as np
 from ppo_jax.checkpoint import Checkpointer, CheckpointError
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.evaluation import make_evaluator, make_policy
+from ppo_jax.networks import Networks
 from ppo_jax.trainer import Trainer, TrainState, make_train
 
 ProgressFn = Callable[[int, Mapping[str, float]], None]
@@ -48,6 +49,8 @@ class TrainResult:
       run_dir: where logs and checkpoints were written (``None`` if nowhere).
       policy: deterministic ``policy(obs) -> action`` with the normaliser
         inside; ``obs`` is ``[obs_size]`` or ``[N, obs_size]``.
+      networks: the policy and value modules ``state.params`` belong to, and the
+        action box (for a policy of one's own, e.g. :mod:`ppo_jax.export`'s).
     """
 
     config: TrainConfig
@@ -56,6 +59,7 @@ class TrainResult:
     evals: dict[str, np.ndarray]
     run_dir: Path | None
     policy: Callable[[Any], np.ndarray]
+    networks: Networks
 
     @property
     def env_steps(self) -> int:
@@ -422,15 +426,11 @@ class _Saves:
         self._time = time.perf_counter()
 
     def on_interrupt(self, state: TrainState, err: BaseException, run_dir: Path | None) -> str:
-        """Saves ``state`` if it is whole and finite; says what was kept."""
+        """Saves ``state`` (whole: signals land between chunks) if it is finite; says what was kept."""
         why = f"interrupted by {err.args[0]}" if isinstance(err, Interrupted) else "interrupted"
         if self.checkpointer is None:
             return f"{why}: nothing saved (no output directory)"
-        leaves = jax.tree.leaves(state)
-        whole = not any(getattr(x, "is_deleted", lambda: False)() for x in leaves)
-        if whole:
-            jax.block_until_ready(state)
-        if whole and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
+        if all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
             if int(state.iteration) != self.last:
                 self.save(state)
             return f"{why}: saved iteration {int(state.iteration)}; continue with --resume {run_dir}"
@@ -560,7 +560,13 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             f"({steps:,} env steps in {wall:.0f}s, {steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)"
         )
     return TrainResult(
-        cfg, state, metrics_out, _evals_from_metrics(metrics_out), run_dir, deterministic_policy(trainer, state)
+        cfg,
+        state,
+        metrics_out,
+        _evals_from_metrics(metrics_out),
+        run_dir,
+        deterministic_policy(trainer, state),
+        trainer.networks,
     )
 
 
@@ -578,7 +584,7 @@ def load(run_dir: str | Path) -> TrainResult:
         checkpointer.close()
     metrics = read_metrics(run_dir) if (run_dir / "metrics.csv").exists() else {}
     evals = _evals_from_metrics(metrics) if metrics else {}
-    return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state))
+    return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state), trainer.networks)
 
 
 __all__ = ["CheckpointError", "Interrupted", "TrainResult", "TrainingDiverged", "load", "read_metrics", "run"]

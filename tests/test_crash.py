@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from test_cli import TINY
+from test_cli import TINY, cli
 
 import ppo_jax
 from ppo_jax import TrainConfig
@@ -95,13 +95,7 @@ def test_kill_9_loses_at_most_one_interval_and_the_resumed_run_ends_bit_for_bit(
     assert 0 <= logged - kept <= every, (logged, kept)
 
     target = kept + 6  # iterations of the finished run
-    out = subprocess.run(
-        [sys.executable, "-m", "ppo_jax.train", "--resume", str(run), "--total-timesteps", str(target * BATCH)],
-        capture_output=True,
-        text=True,
-        env=subprocess_env,
-        timeout=300,
-    )
+    out = cli(["--resume", str(run), "--total-timesteps", str(target * BATCH)], subprocess_env)
     assert out.returncode == 0, out.stderr
     assert f"resumed {run} at iteration {kept} " in out.stdout
     np.testing.assert_array_equal(read_metrics(run)["iteration"], np.arange(target + 1))
@@ -157,13 +151,7 @@ def test_an_output_directory_that_cannot_be_written_is_refused_before_compiling(
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
     t0 = time.monotonic()
-    out = subprocess.run(
-        [sys.executable, "-m", "ppo_jax.train", *ARGS, "--output-dir", str(blocker / "runs")],
-        capture_output=True,
-        text=True,
-        env=subprocess_env,
-        timeout=120,
-    )
+    out = cli([*ARGS, "--output-dir", str(blocker / "runs")], subprocess_env, timeout=120)
     assert out.returncode == 2
     assert re.search(r"error: cannot write the run directory .*a_file/runs.*choose a writable --output-dir", out.stderr)
     assert "Traceback" not in out.stderr and "compiled" not in out.stdout
