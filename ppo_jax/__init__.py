@@ -49,8 +49,9 @@ def __getattr__(name: str):
     """The command modules ``ppo_jax.evaluate`` (scoring), ``ppo_jax.export`` (the
     policy as a jax.export artefact) and ``ppo_jax.plot``: each is the module of that
     name (for ``python -m ppo_jax.NAME``), callable as its function
-    (ppo_jax/_modules.py); imported on first use, so that ``python -m`` runs it only once."""
-    if name in ("evaluate", "export", "plot"):
+    (ppo_jax/_modules.py); imported on first use, so that ``python -m`` runs it only once.
+    ``ppo_jax.video`` (rendering, which ``evaluate --video`` uses) is imported on first use too."""
+    if name in ("evaluate", "export", "plot", "video"):
         import importlib
 
         return importlib.import_module(f"ppo_jax.{name}")
@@ -83,6 +84,8 @@ __all__ = [
     "load",
     "losses",
     "make_train",
+    "plot",
     "preset",
     "train",
+    "video",
 ]
