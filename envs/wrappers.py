@@ -304,19 +304,22 @@ class EpisodeStats(Wrapper):
         )
 
 
-def wrap_for_training(env: Env, num_envs: int, episode_length: int | None = None) -> EpisodeStats:
+def wrap_for_training(
+    env: Env, num_envs: int, episode_length: int | None = None, max_vmap: int | None = None
+) -> EpisodeStats:
     """The batched, auto-resetting, time-limited env the trainer steps.
 
     Args:
       env: an unbatched task.
       num_envs: number of parallel environments.
       episode_length: time limit; the task's own (Gymnasium's) when ``None``.
+      max_vmap: most environments per ``jax.vmap`` (see :class:`Batch`; default: the task's).
     """
     limit = env.episode_length if episode_length is None else episode_length
-    return EpisodeStats(AutoReset(Batch(TimeLimit(env, limit), num_envs)))
+    return EpisodeStats(AutoReset(Batch(TimeLimit(env, limit), num_envs, max_vmap)))
 
 
-def wrap_for_eval(env: Env, num_envs: int, episode_length: int | None = None) -> Batch:
+def wrap_for_eval(env: Env, num_envs: int, episode_length: int | None = None, max_vmap: int | None = None) -> Batch:
     """A batched, time-limited env without auto-reset, for evaluation."""
     limit = env.episode_length if episode_length is None else episode_length
-    return Batch(TimeLimit(env, limit), num_envs)
+    return Batch(TimeLimit(env, limit), num_envs, max_vmap)

@@ -114,7 +114,10 @@ class TrainConfig:
     """Normalise advantages (ppo: within each minibatch; a2c, trpo: over the batch);
     default on, off for a2c."""
     reward_scale: float = 1.0
-    """Rewards are multiplied by this before GAE."""
+    """Rewards are multiplied by this before GAE (after ``normalize_rewards``)."""
+    normalize_rewards: bool = False
+    """Divide rewards by the running standard deviation of the discounted return (Gymnasium's
+    ``NormalizeReward``, SB3's ``VecNormalize``), so value targets are of order one."""
     vf_coef: float | None = None
     """ppo, a2c: weight c1 of the value loss (0.5)."""
     ent_coef: float | None = None

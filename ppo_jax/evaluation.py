@@ -41,13 +41,14 @@ def make_evaluator(
     num_episodes: int,
     normalize_observations: bool,
     episode_length: int | None = None,
+    max_vmap: int | None = None,
 ) -> Callable[[Any, RunningStats, jax.Array], EvalResult]:
     """``play(policy_params, obs_stats, key) -> EvalResult``: one full episode in each of ``num_episodes`` envs.
 
     Each episode ends at its first termination or at the time limit; steps after
-    that are not counted.
+    that are not counted. ``max_vmap``: most envs per ``jax.vmap`` (default: the task's).
     """
-    env = envs.wrap_for_eval(task, num_episodes, episode_length)
+    env = envs.wrap_for_eval(task, num_episodes, episode_length, max_vmap)
     policy = make_policy(networks, normalize_observations)
     horizon = env.max_steps
 

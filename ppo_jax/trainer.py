@@ -47,6 +47,8 @@ class TrainState:
     opt_state: optax.OptState  # the algorithm's optimiser state
     obs_stats: RunningStats
     env_state: Any  # envs.wrappers.EpisodeStatsState, batched
+    return_stats: RunningStats  # [1]: of the discounted return (``normalize_rewards``)
+    discounted_return: jax.Array  # [num_envs]: each env's discounted return so far this episode
     key: jax.Array  # uint32[2]
     iteration: jax.Array  # int32[]: iterations done; env steps = iteration * batch_size
     hparams: Hyperparams  # the algorithm's traced numbers
@@ -118,10 +120,11 @@ def device_mesh(devices: tuple[Any, ...]) -> Mesh:
 
 
 def state_specs(state: TrainState) -> TrainState:
-    """``PartitionSpec`` of every leaf: the env axis of ``env_state`` on :data:`AXIS`."""
+    """``PartitionSpec`` of every leaf: the env axis of ``env_state`` and
+    ``discounted_return`` on :data:`AXIS`."""
     split, whole = PartitionSpec(AXIS), PartitionSpec()
     specs = jax.tree.map(lambda _: whole, state)
-    return specs.replace(env_state=jax.tree.map(lambda _: split, state.env_state))
+    return specs.replace(env_state=jax.tree.map(lambda _: split, state.env_state), discounted_return=split)
 
 
 def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
@@ -157,10 +160,39 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     return tuple(available[:n])
 
 
-def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
+def scale_rewards(
+    reward: jax.Array,
+    done: jax.Array,
+    stats: RunningStats,
+    discounted_return: jax.Array,
+    gamma: jax.Array,
+    axis: str | None = None,
+) -> tuple[jax.Array, RunningStats, jax.Array]:
+    """Rewards ``[T, B]`` divided by the running standard deviation of the discounted
+    return (Gymnasium's ``NormalizeReward``, SB3's ``VecNormalize(norm_reward=True)``),
+    so value targets are of order one whatever the task's reward scale.
+
+    Each env's return ``G <- gamma G + r`` restarts after its episode ends (``done``);
+    every ``G`` of the rollout joins ``stats`` before the rollout is scaled.
+    Returns ``(scaled rewards, stats, each env's G after the rollout)``.
+    """
+
+    def step(g: jax.Array, x: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        r, d = x
+        g = g * gamma + r
+        return jnp.where(d, 0.0, g), g
+
+    discounted_return, seen = jax.lax.scan(step, discounted_return, (reward, done))
+    stats = update_stats(stats, seen[..., None], axis)
+    return reward / jnp.sqrt(stats.var[0] + 1e-8), stats, discounted_return
+
+
+def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | None = None) -> Trainer:
     """Builds the pure training functions for ``cfg`` on ``task`` (default:
     ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``). Traces only
     ``init``, for the train state's shapes; the chunk is traced when it is compiled.
+    ``max_vmap`` caps the environments stepped in one ``jax.vmap`` (default: the
+    task's ``max_vmap``; :mod:`ppo_jax.sweep` lowers it by its own vmap's width).
 
     ``Trainer.chunk`` runs on ``Trainer.devices``. ``Trainer.iteration`` is one
     device's iteration: with one device, the whole iteration on all ``num_envs``
@@ -171,8 +203,8 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
     devices = resolve_devices(cfg)
     n_dev = len(devices)
     axis = AXIS if n_dev > 1 else None
-    env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length)
-    local_env = envs.wrap_for_training(task, cfg.num_envs // n_dev, cfg.episode_length) if axis else env
+    env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length, max_vmap)
+    local_env = envs.wrap_for_training(task, cfg.num_envs // n_dev, cfg.episode_length, max_vmap) if axis else env
     networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
     ctx = Context(cfg, networks, axis, n_dev)
     learner = algo.make_learner(ctx)
@@ -189,6 +221,8 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
             opt_state=learner.init(params),
             obs_stats=RunningStats.create(task.observation_size),
             env_state=env_state,
+            return_stats=RunningStats.create(1),
+            discounted_return=jnp.zeros(cfg.num_envs, jnp.float32),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
             hparams=algo.Hyperparams.from_config(cfg),
@@ -204,8 +238,13 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
 
         values = ctx.value(state.params["value"], state.obs_stats, tr.obs)
         next_values = ctx.value(state.params["value"], state.obs_stats, tr.final_obs)
+        reward, return_stats, discounted_return = tr.reward, state.return_stats, state.discounted_return
+        if cfg.normalize_rewards:
+            reward, return_stats, discounted_return = scale_rewards(
+                tr.reward, tr.terminated | tr.truncated, return_stats, discounted_return, hp.gamma, axis
+            )
         advantages, returns = compute_gae(
-            tr.reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
+            reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda
         )
         flat = lambda x: x.reshape((ctx.local_batch,) + x.shape[2:])  # noqa: E731
         samples = Samples(
@@ -232,7 +271,9 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None) -> Trainer:
         metrics["rollout/terminated"] = ctx.mean(tr.terminated.mean())
         metrics["rollout/truncated"] = ctx.mean(tr.truncated.mean())
         metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
-        new_state = TrainState(params, opt_state, obs_stats, env_state, key, state.iteration + 1, hp)
+        new_state = TrainState(
+            params, opt_state, obs_stats, env_state, return_stats, discounted_return, key, state.iteration + 1, hp
+        )
         return new_state, metrics
 
     def local_chunk(state: TrainState) -> tuple[TrainState, Metrics]:

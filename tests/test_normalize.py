@@ -44,3 +44,27 @@ def test_non_finite_observations_are_left_out():
         np.testing.assert_array_equal(a, b)
     empty = update(RunningStats.create(3), np.full((2, 3), np.inf, np.float32))
     assert float(empty.count) == 0 and np.isfinite(empty.mean).all() and np.isfinite(empty.var).all()
+
+
+def test_reward_scaling_matches_a_numpy_discounted_return_loop():
+    """``normalize_rewards``: rewards divided by the std of every discounted return seen,
+    each env's return restarting after its episode ends, carried across rollouts."""
+    import jax.numpy as jnp
+
+    from ppo_jax.trainer import scale_rewards
+
+    rng = np.random.default_rng(4)
+    T, B, gamma = 16, 5, 0.9
+    stats, g = RunningStats.create(1), jnp.zeros(B)
+    seen, g_ref = [], np.zeros(B)
+    for _ in range(3):  # three rollouts
+        reward = rng.normal(2.0, 3.0, (T, B)).astype(np.float32)
+        done = rng.random((T, B)) < 0.15
+        scaled, stats, g = scale_rewards(jnp.asarray(reward), jnp.asarray(done), stats, g, jnp.float32(gamma))
+        for t in range(T):
+            g_ref = g_ref * gamma + reward[t]
+            seen.append(g_ref.copy())
+            g_ref = np.where(done[t], 0.0, g_ref)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-5)
+        std = np.std(np.concatenate(seen))
+        np.testing.assert_allclose(scaled, reward / std, rtol=1e-4)
