@@ -47,11 +47,12 @@ if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""
 
 def __getattr__(name: str):
     """The command modules ``ppo_jax.evaluate`` (scoring), ``ppo_jax.export`` (the
-    policy as a jax.export artefact) and ``ppo_jax.plot``: each is the module of that
+    policy as a jax.export artefact), ``ppo_jax.plot``, ``ppo_jax.sweep`` and
+    ``ppo_jax.compare``: each is the module of that
     name (for ``python -m ppo_jax.NAME``), callable as its function
     (ppo_jax/_modules.py); imported on first use, so that ``python -m`` runs it only once.
     ``ppo_jax.video`` (rendering, which ``evaluate --video`` uses) is imported on first use too."""
-    if name in ("evaluate", "export", "plot", "video"):
+    if name in ("evaluate", "export", "plot", "video", "sweep", "compare"):
         import importlib
 
         return importlib.import_module(f"ppo_jax.{name}")
@@ -85,7 +86,9 @@ __all__ = [
     "losses",
     "make_train",
     "plot",
+    "compare",
     "preset",
+    "sweep",
     "train",
     "video",
 ]

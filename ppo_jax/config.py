@@ -407,7 +407,20 @@ def _validate(c: TrainConfig) -> None:
     )
 
 
-#: PPO's per-task settings that train well on a 2-core CPU (see docs/RESULTS.md).
+_SMALL_BATCH: dict[str, Any] = dict(
+    num_envs=16,
+    unroll_length=128,
+    num_minibatches=32,
+    update_epochs=10,
+    learning_rate=3e-4,
+    anneal_lr=True,
+    normalize_rewards=True,
+    iterations_per_chunk=10,
+    num_eval_envs=16,
+)
+
+#: PPO's per-task settings: the published score within minutes on a 2-core CPU's native
+#: backend (see docs/RESULTS.md, "Presets against the published scores").
 _PPO_PRESETS: dict[str, dict[str, Any]] = {
     "pointmass": dict(
         total_timesteps=200_000,
@@ -429,49 +442,46 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
         iterations_per_chunk=10,
         gamma=0.95,
     ),
+    # RL Zoo's HalfCheetah settings (one 512-step rollout per update) as 8 envs x 64 steps:
+    # 20 epochs of 64-sample minibatches, small steps, a narrow initial policy, 256x256 ReLU.
     "halfcheetah": dict(
-        total_timesteps=1_200_000,
-        num_envs=256,
-        unroll_length=32,
+        total_timesteps=1_000_000,
+        num_envs=8,
+        unroll_length=64,
         num_minibatches=8,
-        update_epochs=4,
-        learning_rate=3e-4,
-        iterations_per_chunk=10,
+        update_epochs=20,
+        learning_rate=2.0633e-5,
+        ent_coef=0.000401762,
+        clip_eps=0.1,
+        gae_lambda=0.92,
+        gamma=0.98,
+        max_grad_norm=0.8,
+        vf_coef=0.58096,
+        policy_hidden=(256, 256),
+        value_hidden=(256, 256),
+        activation="relu",
+        init_log_std=-2.0,
+        normalize_rewards=True,
+        iterations_per_chunk=50,
         eval_every=5,
         num_eval_envs=16,
     ),
+    # SB3's PPO defaults (2048-step rollouts as 8 envs x 256, 10 epochs of 64-sample
+    # minibatches), trained 3M steps.
     "hopper": dict(
         total_timesteps=3_000_000,
-        num_envs=256,
-        unroll_length=32,
-        num_minibatches=8,
-        update_epochs=4,
+        num_envs=8,
+        unroll_length=256,
+        num_minibatches=32,
+        update_epochs=10,
         learning_rate=3e-4,
         iterations_per_chunk=10,
+        num_eval_envs=16,
     ),
-    "humanoid": dict(
-        total_timesteps=10_000_000,
-        num_envs=512,
-        unroll_length=32,
-        num_minibatches=16,
-        update_epochs=4,
-        learning_rate=3e-4,
-        iterations_per_chunk=10,
-        policy_hidden=(256, 256),
-        value_hidden=(256, 256),
-    ),
-    "humanoidstandup": dict(
-        total_timesteps=10_000_000,
-        num_envs=512,
-        unroll_length=32,
-        num_minibatches=16,
-        update_epochs=4,
-        learning_rate=3e-4,
-        iterations_per_chunk=10,
-        policy_hidden=(256, 256),
-        value_hidden=(256, 256),
-        reward_scale=0.01,
-    ),
+    # 2048-step rollouts as 16 envs x 128, 10 epochs of 64-sample minibatches, the learning
+    # rate annealed, rewards normalised by the discounted return's scale.
+    "humanoid": dict(_SMALL_BATCH, total_timesteps=2_000_000),
+    "humanoidstandup": dict(_SMALL_BATCH, total_timesteps=2_000_000),
 }
 
 

@@ -1,7 +1,8 @@
-"""Wall time to a Gymnasium-scored HalfCheetah-v5 return: ppo_jax, Brax's PPO and Stable-Baselines3 PPO.
+"""Wall time to a Gymnasium-scored return on a MuJoCo task: ppo_jax (each backend), Brax's PPO and Stable-Baselines3 PPO.
 
-    python scripts/time_to_result.py [--trainers ppo_jax brax sb3] [--target 1500] [--budget-min 20]
-        [--episodes 5] [--seed 0] [--json PATH] [--cache] [--ppo-jax KEY=VALUE ...]
+    python scripts/time_to_result.py [--env halfcheetah] [--trainers ppo_jax ppo_jax_mjx brax sb3]
+        [--target R] [--budget-min 20] [--episodes 5] [--seed 0] [--json PATH] [--cache]
+        [--ppo-jax KEY=VALUE ...]
 
 Needs the ``bench`` extra for ``sb3`` (``pip install torch==2.13.0`` first on a
 CPU-only machine, then ``pip install -e '.[bench]'``).
@@ -12,31 +13,36 @@ included) and is stopped while it scores. Training stops at the first score
 at or above ``--target``, or at the first score after ``--budget-min`` minutes
 of training time (each trainer trains at least once).
 
-Scoring is the same for all three: the deterministic policy (the Gaussian's
-mean, with the trainer's observation normaliser) plays ``--episodes`` episodes
-of ``gymnasium.make("HalfCheetah-v5")``, native MuJoCo with the file's own
-solver, from reset seeds ``10_000 + i``; the score is the mean undiscounted
-return. The target 1500 is CleanRL's PPO at 1M steps.
+``--target`` defaults to the task's best published 1M-step PPO return
+(:data:`TARGETS`: HalfCheetah 5819, SB3 RL Zoo; Hopper 2609, Tianshou; Reacher
+-4.1, Tianshou; Humanoid 787, Tianshou; HumanoidStandup 109,326, CleanRL at 8M
+steps). The goal: ppo_jax in at most a fifth of SB3's time wherever SB3 reaches
+the target within its budget.
 
-Settings, each trainer's own recommended ones for HalfCheetah:
+Scoring is the same for all: the deterministic policy (the Gaussian's mean,
+with the trainer's observation normaliser) plays ``--episodes`` episodes of
+``gymnasium.make("<Task>-v5")``, native MuJoCo with the file's own solver, from
+reset seeds ``10_000 + i``; the score is the mean undiscounted return.
 
-- ``ppo_jax``: the ``halfcheetah`` preset (``ppo_jax.preset("halfcheetah")``:
-  256 envs on MJX split over the host devices, unroll 32, 8 minibatches, 4
-  epochs), compiled from scratch unless ``--cache`` (the CLI's persistent
-  compilation cache, at ``$PPO_JAX_CACHE``), scored after every compiled chunk
-  (81,920 env steps). The chunk is driven directly (``Trainer.chunk``), without
-  the CLI's MJX evaluations, logs and checkpoints.
-- ``brax``: Brax's published HalfCheetah PPO settings (unroll 20, batch 512 x
-  32 minibatches, 8 epochs, discount 0.95, learning rate 3e-4, entropy 1e-3,
-  observation normalisation) on our MJX ``halfcheetah`` task, with one change:
-  1024 envs instead of 2048, because 1024 envs per device in one vmap stall
-  XLA:CPU (see docs/BENCHMARKS.md); each update still sees the same 16,384
-  unrolls. ``num_evals`` only sets how often it is scored (every training
-  step, 327,680 env steps); Brax's own evaluations are off.
-- ``sb3``: the RL Baselines3 Zoo hyperparameters for PPO on HalfCheetah (one
-  env, ``VecNormalize``, n_steps 512, batch 64, 20 epochs, gamma 0.98, lr
-  2.0633e-5, 256x256 ReLU networks, log-std init -2) on the native Gymnasium
-  env, scored every 20,480 env steps.
+Settings, each trainer's own recommended ones for the task:
+
+- ``ppo_jax`` / ``ppo_jax_mjx``: the task's preset (``ppo_jax.preset(env)``,
+  what ``python -m ppo_jax.train --env E`` runs) on the native backend / on
+  MJX, compiled from scratch unless ``--cache`` (the CLI's persistent
+  compilation cache, at ``$PPO_JAX_CACHE``), scored after every compiled chunk.
+  The chunk is driven directly (``Trainer.chunk``), without the CLI's
+  evaluations, logs and checkpoints.
+- ``brax`` (HalfCheetah only): Brax's published HalfCheetah PPO settings (unroll
+  20, batch 512 x 32 minibatches, 8 epochs, discount 0.95, learning rate 3e-4,
+  entropy 1e-3, observation normalisation) on our MJX ``halfcheetah`` task,
+  with one change: 1024 envs instead of 2048, because 1024 envs per device in
+  one vmap stall XLA:CPU (see docs/BENCHMARKS.md); each update still sees the
+  same 16,384 unrolls. ``num_evals`` only sets how often it is scored (every
+  training step, 327,680 env steps); Brax's own evaluations are off.
+- ``sb3``: the RL Baselines3 Zoo hyperparameters for PPO on the task
+  (:data:`SB3_ZOO`; one env, ``VecNormalize``; HumanoidStandup has no zoo entry
+  and gets SB3's defaults with ``VecNormalize``) on the native Gymnasium env,
+  scored every 20,480 env steps.
 """
 
 from __future__ import annotations
@@ -58,9 +64,17 @@ import numpy as np
 
 START = time.perf_counter()  # the child's clock: before jax, torch or MuJoCo are imported
 
-TRAINERS = ("ppo_jax", "brax", "sb3")
-ENV_ID = "HalfCheetah-v5"
+TRAINERS = ("ppo_jax", "ppo_jax_mjx", "brax", "sb3")
 SCORE_SEED = 10_000
+
+#: The best published 1M-step PPO return of each task (see the module docstring).
+TARGETS = {"halfcheetah": 5819.0, "hopper": 2609.0, "reacher": -4.1, "humanoid": 787.0, "humanoidstandup": 109_326.0}
+
+
+def env_id(env: str) -> str:
+    import envs
+
+    return envs.gymnasium_id(env)
 
 
 class Stop(Exception):
@@ -70,12 +84,13 @@ class Stop(Exception):
 class Run:
     """The clock, the scores so far and the stopping rule of one child."""
 
-    def __init__(self, name: str, target: float, budget_s: float, episodes: int, overrides: list[str]):
+    def __init__(self, name: str, env: str, target: float, budget_s: float, episodes: int, overrides: list[str]):
         import gymnasium
 
         self.name, self.target, self.budget_s, self.episodes = name, target, budget_s, episodes
         self.overrides = overrides  # ppo_jax's --ppo-jax pairs, recorded with the result
-        self.env = gymnasium.make(ENV_ID)
+        self.task = env
+        self.env = gymnasium.make(env_id(env))
         self.scoring_s = 0.0
         self.scores: list[dict[str, float]] = []
 
@@ -104,6 +119,7 @@ class Run:
         best = max(self.scores, key=lambda s: s["score"])
         return {
             "trainer": self.name,
+            "env": self.task,
             "overrides": self.overrides,
             "target": self.target,
             "reached": hit is not None,
@@ -137,7 +153,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     return out
 
 
-def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool) -> None:
+def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool, backend: str) -> None:
     import ppo_jax  # sets up one XLA:CPU host device per core before jax starts
 
     # isort: split
@@ -150,7 +166,7 @@ def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool) -> 
     if cache:  # as `python -m ppo_jax.train` does
         enable_compilation_cache()
 
-    cfg = ppo_jax.preset("halfcheetah", output_dir=None, progress=False, seed=seed, **overrides)
+    cfg = ppo_jax.preset(run.task, output_dir=None, progress=False, seed=seed, **{"backend": backend, **overrides})
     trainer = ppo_jax.make_train(cfg)
     state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(cfg.seed)))
     chunk = trainer.compile_chunk(state)
@@ -227,18 +243,65 @@ def run_brax(run: Run, seed: int, num_envs: int = 1024) -> None:
         )
 
 
-SB3_HALFCHEETAH = dict(
-    n_steps=512,
-    batch_size=64,
-    gamma=0.98,
-    learning_rate=2.0633e-05,
-    ent_coef=0.000401762,
-    clip_range=0.1,
-    n_epochs=20,
-    gae_lambda=0.92,
-    max_grad_norm=0.8,
-    vf_coef=0.58096,
-)
+_ZOO_BIG = dict(log_std_init=-2, ortho_init=False, relu=True, net_arch=[256, 256])
+
+#: RL Baselines3 Zoo's PPO hyperparameters per task (n_envs 1, ``VecNormalize``); ``policy``
+#: holds the policy keywords (``relu``: ReLU activations).
+SB3_ZOO: dict[str, dict[str, Any]] = {
+    "halfcheetah": dict(
+        n_steps=512,
+        batch_size=64,
+        gamma=0.98,
+        learning_rate=2.0633e-05,
+        ent_coef=0.000401762,
+        clip_range=0.1,
+        n_epochs=20,
+        gae_lambda=0.92,
+        max_grad_norm=0.8,
+        vf_coef=0.58096,
+        policy=_ZOO_BIG,
+    ),
+    "hopper": dict(
+        n_steps=512,
+        batch_size=32,
+        gamma=0.999,
+        learning_rate=9.80828e-05,
+        ent_coef=0.00229519,
+        clip_range=0.2,
+        n_epochs=5,
+        gae_lambda=0.99,
+        max_grad_norm=0.7,
+        vf_coef=0.835671,
+        policy=_ZOO_BIG,
+    ),
+    "reacher": dict(
+        n_steps=512,
+        batch_size=32,
+        gamma=0.9,
+        learning_rate=0.000104019,
+        ent_coef=7.52585e-08,
+        clip_range=0.3,
+        n_epochs=5,
+        gae_lambda=1.0,
+        max_grad_norm=0.9,
+        vf_coef=0.950368,
+        policy={},
+    ),
+    "humanoid": dict(
+        n_steps=512,
+        batch_size=256,
+        gamma=0.95,
+        learning_rate=3.56987e-05,
+        ent_coef=0.00238306,
+        clip_range=0.3,
+        n_epochs=5,
+        gae_lambda=0.9,
+        max_grad_norm=2.0,
+        vf_coef=0.431892,
+        policy=_ZOO_BIG,
+    ),
+    "humanoidstandup": dict(policy={}),  # no zoo entry: SB3's defaults
+}
 
 
 def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
@@ -247,17 +310,14 @@ def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
     from stable_baselines3.common.vec_env import VecNormalize
     from torch import nn
 
-    env = VecNormalize(make_vec_env(ENV_ID, n_envs=1, seed=seed))
-    model = PPO(
-        "MlpPolicy",
-        env,
-        seed=seed,
-        device="cpu",
-        policy_kwargs=dict(
-            log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[256, 256], vf=[256, 256])
-        ),
-        **SB3_HALFCHEETAH,
-    )
+    settings = dict(SB3_ZOO[run.task])
+    policy_kwargs = dict(settings.pop("policy"))
+    if policy_kwargs.pop("relu", False):
+        policy_kwargs["activation_fn"] = nn.ReLU
+    if "net_arch" in policy_kwargs:
+        policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"], vf=policy_kwargs["net_arch"])
+    env = VecNormalize(make_vec_env(env_id(run.task), n_envs=1, seed=seed))
+    model = PPO("MlpPolicy", env, seed=seed, device="cpu", policy_kwargs=policy_kwargs, **settings)
 
     def policy(obs: np.ndarray) -> np.ndarray:
         return model.predict(env.normalize_obs(obs), deterministic=True)[0]
@@ -274,10 +334,11 @@ def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
 
 
 def child(name: str, args: argparse.Namespace) -> None:
-    overrides = args.ppo_jax if name == "ppo_jax" else []
-    run = Run(name, args.target, args.budget_min * 60, args.episodes, overrides)
-    if name == "ppo_jax":
-        run_ppo_jax(run, args.seed, parse_overrides(overrides), args.cache)
+    overrides = args.ppo_jax if name.startswith("ppo_jax") else []
+    run = Run(name, args.env, args.target, args.budget_min * 60, args.episodes, overrides)
+    if name in ("ppo_jax", "ppo_jax_mjx"):
+        backend = "native" if name == "ppo_jax" else "mjx"
+        run_ppo_jax(run, args.seed, parse_overrides(overrides), args.cache, backend)
     elif name == "brax":
         run_brax(run, args.seed)
     else:
@@ -298,8 +359,9 @@ def fmt_row(r: dict[str, Any]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trainers", nargs="+", choices=TRAINERS, default=list(TRAINERS))
-    parser.add_argument("--target", type=float, default=1500.0, help="Gymnasium return to reach")
+    parser.add_argument("--env", choices=sorted(TARGETS), default="halfcheetah")
+    parser.add_argument("--trainers", nargs="+", choices=TRAINERS, default=["ppo_jax", "ppo_jax_mjx", "sb3"])
+    parser.add_argument("--target", type=float, help="Gymnasium return to reach (default: the task's TARGETS)")
     parser.add_argument("--budget-min", type=float, default=20.0, help="training minutes per trainer at most")
     parser.add_argument("--episodes", type=int, default=5, help="Gymnasium episodes per score")
     parser.add_argument("--seed", type=int, default=0)
@@ -314,18 +376,22 @@ def main() -> None:
         nargs="*",
         default=[],
         metavar="KEY=VALUE",
-        help="overrides of ppo_jax's halfcheetah preset, e.g. init_log_std=-1 gamma=0.98",
+        help="overrides of ppo_jax's preset for --env, e.g. init_log_std=-1 gamma=0.98",
     )
     parser.add_argument("--child", choices=TRAINERS, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.target is None:
+        args.target = TARGETS[args.env]
+    if "brax" in args.trainers and args.env != "halfcheetah":
+        parser.error("brax has published settings for halfcheetah only; drop brax from --trainers")
     if args.episodes < 1 or args.budget_min <= 0:
         parser.error("--episodes must be >= 1 and --budget-min > 0")
     if args.child:
         child(args.child, args)
         return
 
-    print(f"{platform.node()} ({os.cpu_count()} CPUs); target {args.target} on {ENV_ID}", flush=True)
-    passed = ["--target", str(args.target), "--budget-min", str(args.budget_min)]
+    print(f"{platform.node()} ({os.cpu_count()} CPUs); target {args.target} on {env_id(args.env)}", flush=True)
+    passed = ["--env", args.env, "--target", str(args.target), "--budget-min", str(args.budget_min)]
     passed += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--ppo-jax", *args.ppo_jax]
     passed += ["--cache"] if args.cache else []
     rows: list[dict[str, Any]] = []

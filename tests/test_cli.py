@@ -141,15 +141,23 @@ def test_wandb_needs_a_run_directory():
 
 
 def test_the_command_modules_are_reachable_from_the_package(subprocess_env):
-    """``import ppo_jax`` alone gives ``ppo_jax.evaluate``, ``.export``, ``.plot`` and ``.video``
-    (as README's API uses them), each imported on first use."""
+    """``import ppo_jax`` alone gives ``ppo_jax.evaluate``, ``.export``, ``.plot``, ``.video``,
+    ``.sweep`` and ``.compare`` (as README's API uses them), each imported on first use."""
     code = (
         "import sys, ppo_jax\n"
-        "names = ('evaluate', 'export', 'plot', 'video')\n"
+        "names = ('evaluate', 'export', 'plot', 'video', 'sweep', 'compare')\n"
         "assert not any(f'ppo_jax.{n}' in sys.modules for n in names)\n"
         "print(ppo_jax.evaluate.play_gymnasium.__name__, ppo_jax.export.load_policy.__name__, "
-        "ppo_jax.plot.plot_groups.__name__, ppo_jax.video.render_frames.__name__)"
+        "ppo_jax.plot.plot_groups.__name__, ppo_jax.video.render_frames.__name__, "
+        "ppo_jax.sweep.plan.__name__, ppo_jax.compare.write_results.__name__)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=subprocess_env, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["play_gymnasium", "load_policy", "plot_groups", "render_frames"]
+    assert out.stdout.split() == [
+        "play_gymnasium",
+        "load_policy",
+        "plot_groups",
+        "render_frames",
+        "plan",
+        "write_results",
+    ]

@@ -115,8 +115,12 @@ def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
 
 @pytest.mark.slow
 def test_halfcheetah_learns_to_run():
-    """The default run's first 400k steps (about 3 minutes): the cheetah must run forward."""
-    cfg = ppo_jax.preset("halfcheetah", total_timesteps=400_000, output_dir=None, progress=False, eval_every=0)
+    """The throughput layout's first 400k steps on MJX (about 3 minutes): the cheetah must run forward."""
+    from test_native import THROUGHPUT
+
+    cfg = ppo_jax.TrainConfig(
+        env="halfcheetah", output_dir=None, progress=False, **{**THROUGHPUT, "total_timesteps": 400_000}
+    )
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]
     assert abs(returns[0]) < 50  # the initial mean action barely moves it

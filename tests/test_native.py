@@ -296,16 +296,23 @@ def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
 
 @pytest.mark.slow
 def test_native_halfcheetah_learns_to_run():
-    """The default run on the native backend (1.2M env steps, about 45 s on 2 cores; the suite's
-    learning checks are the pointmass ones, in seconds). Shorter
-    runs are a lottery: at 400k steps the deterministic policy's return swings by hundreds
-    from one chunk to the next (seeds 0, 1, 2 gave 905 to -341), so one seed proves nothing."""
-    cfg = ppo_jax.preset("halfcheetah", backend="native", output_dir=None, progress=False, eval_every=0)
+    """The throughput layout (256 envs x 32 steps, 4 epochs of 8 minibatches, 1.2M env steps:
+    about 45 s on 2 cores; the preset's small batches take 8 minutes, and the suite's learning
+    checks are the pointmass ones, in seconds). Shorter runs are a lottery: at 400k steps the
+    deterministic policy's return swings by hundreds from one chunk to the next (seeds 0, 1, 2
+    gave 905 to -341), so one seed proves nothing."""
+    cfg = ppo_jax.TrainConfig(env="halfcheetah", backend="native", output_dir=None, progress=False, **THROUGHPUT)
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]
     assert abs(returns[0]) < 50, returns
     assert returns[-1] > 300, returns
     assert np.all(result.metrics["env/physics_resets"][1:] == 0)
+
+
+#: HalfCheetah's throughput layout (the preset before the sample-efficient ones; docs/RESULTS.md).
+THROUGHPUT = dict(
+    total_timesteps=1_200_000, num_envs=256, unroll_length=32, num_minibatches=8, update_epochs=4, eval_every=0
+)
 
 
 #: Two iterations of a few envs on the native backend (test_video shares the shapes).

@@ -13,12 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_cli import TINY
+from test_trainer import leaves_equal, small
 
 import ppo_jax
 from ppo_jax import sweep as sweep_module
 from ppo_jax.sweep import DIVERGED, plan, sweep
-from tests.test_cli import TINY
-from tests.test_trainer import leaves_equal, small
 
 
 def params_close(a, b) -> None:
@@ -134,3 +134,20 @@ def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
         timeout=300,
     )
     assert bad.returncode == 2 and "num_envs shapes the compiled program" in bad.stderr
+
+
+def test_a_wide_mjx_sweep_keeps_each_vmap_under_the_tasks_limit():
+    """Humanoid on MJX (max_vmap 32): 8 runs of 64 envs over the host devices step their envs in
+    groups small enough that runs x group stays at most 32 in every vmap."""
+    import envs
+
+    cfg = ppo_jax.TrainConfig(env="humanoid", num_envs=64, unroll_length=4, num_minibatches=2, output_dir=None)
+    limit = envs.make("humanoid").max_vmap
+    program = sweep_module._build(cfg, 8)
+    env = program.trainer.env
+    while not hasattr(env, "group_size"):
+        env = env.env
+    per_device = 8 // len(program.devices)
+    assert program.group == min(per_device, limit)
+    assert program.group * env.group_size <= limit and 64 % env.group_size == 0
+    assert program.trainer.config.num_envs == 64  # each run keeps its whole env batch
