@@ -137,17 +137,19 @@ def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
 
 
 def test_a_wide_mjx_sweep_keeps_each_vmap_under_the_tasks_limit():
-    """Humanoid on MJX (max_vmap 32): 8 runs of 64 envs over the host devices step their envs in
-    groups small enough that runs x group stays at most 32 in every vmap."""
+    """HalfCheetah on MJX (max_vmap 548): 8 runs of 512 envs over the host devices step their
+    envs in groups small enough that runs x group stays within the limit in every vmap."""
     import envs
 
-    cfg = ppo_jax.TrainConfig(env="humanoid", num_envs=64, unroll_length=4, num_minibatches=2, output_dir=None)
-    limit = envs.make("humanoid").max_vmap
+    cfg = ppo_jax.TrainConfig(env="halfcheetah", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None)
+    limit = envs.make("halfcheetah").max_vmap
     program = sweep_module._build(cfg, 8)
     env = program.trainer.env
     while not hasattr(env, "group_size"):
         env = env.env
     per_device = 8 // len(program.devices)
     assert program.group == min(per_device, limit)
-    assert program.group * env.group_size <= limit and 64 % env.group_size == 0
-    assert program.trainer.config.num_envs == 64  # each run keeps its whole env batch
+    assert program.group * env.group_size <= limit < program.group * 512
+    # the largest divisor of 512 (a power of two) that fits beside the runs
+    assert env.group_size == 2 ** int(np.log2(limit // program.group))
+    assert program.trainer.config.num_envs == 512  # each run keeps its whole env batch
