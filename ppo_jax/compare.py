@@ -328,9 +328,9 @@ def write_results(out: Path, entries: Sequence[Entry], args: CompareArgs) -> Non
         ]
         if runs:
             try:
-                plot.plot_groups(
-                    plot.group_seeds(plot.load_curves(runs)), out / f"{task}.png", title=f"{task} ({args.settings})"
-                )
+                # one curve per algorithm, labelled by it (its settings are the table's)
+                groups = [dataclasses.replace(g, label=g.config.algo) for g in plot.group_seeds(plot.load_curves(runs))]
+                plot.plot_groups(groups, out / f"{task}.png", title=f"{task} ({args.settings} settings)")
                 lines.append(f"![{task}]({task}.png)")
             except (ValueError, FileNotFoundError) as err:
                 lines.append(f"({task}: no curves to draw: {err})")
