@@ -258,7 +258,8 @@ def _labels(settings: Sequence[dict[str, Any]], curves: Sequence[Sequence[Curve]
         return [only[0].name if len(only) == 1 else f"{only[0].config.algo} on {only[0].config.env}"]
     compared = [_compared(s, g[0].config) for s, g in zip(settings, curves, strict=True)]
     names = [f.name for f in dataclasses.fields(TrainConfig)]
-    differing = [n for n in names if len({c.get(n, "absent") for c in compared}) > 1]
+    # a setting a group does not have (total_timesteps, where it sets no schedule) reads as its preset
+    differing = [n for n in names if len({c.get(n, "preset") for c in compared}) > 1]
     return [", ".join(f"{n}={_format_value(s[n])}" for n in differing if n in s) for s in settings]
 
 
