@@ -50,6 +50,9 @@ import envs
 from envs.reference import collect_transitions, make_native, physics_state
 
 TASKS = list(envs.GYMNASIUM_IDS)
+#: The default suite's tasks: HumanoidStandup is Humanoid's model with another reward (the native
+#: backend's bit-for-bit test covers its reward every run); its MJX checks run with -m slow.
+FAST_TASKS = [pytest.param(name, marks=pytest.mark.slow) if name == "humanoidstandup" else name for name in TASKS]
 
 #: One-step samples per task, stepped in chunks of the task's batch size.
 ONE_STEP_SAMPLES = 256
@@ -204,7 +207,7 @@ def check_close(label, ours, ref, tol, failures, outliers=0, outlier_tol=None) -
         failures.append(line)
 
 
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", FAST_TASKS)
 def test_one_step_matches_native(name, compiled_task):
     """From native states spread over episodes, one MJX step (``frame_skip`` physics steps)
     with the same action gives the native observation, reward, termination, reward terms and
@@ -244,7 +247,7 @@ def test_one_step_matches_native(name, compiled_task):
     assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"
 
 
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", FAST_TASKS)
 def test_open_loop_return_matches_native(name, compiled_task):
     """From batch-size native reset states and the same seeded random actions, 50 MJX steps
     give the native reset observation, termination step and return (up to the termination)."""
