@@ -51,6 +51,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
+from envs.wrappers import _group_size
 from ppo_jax._modules import make_callable
 from ppo_jax.checkpoint import Checkpointer
 from ppo_jax.config import TRACED_FIELDS, TrainConfig
@@ -59,6 +60,7 @@ from ppo_jax.runner import (
     EVAL_COLUMNS,
     TrainResult,
     _chunk_rows,
+    _evals_from_metrics,
     _finite_check,
     _MetricsLog,
     _Signals,
@@ -141,10 +143,6 @@ def run_name(cfg: TrainConfig, swept: Sequence[str]) -> str:
     """``{env}_{algo}_s{seed}`` and each swept setting's ``name=value``."""
     parts = [f"{cfg.env}_{cfg.algo}_s{cfg.seed}"] + [f"{n}={getattr(cfg, n)!r}" for n in swept]
     return "_".join(parts)
-
-
-def _group_size(n: int, limit: int) -> int:
-    return max(d for d in range(1, min(n, limit) + 1) if n % d == 0)
 
 
 # --------------------------------------------------------------------------- the program
@@ -448,8 +446,8 @@ def sweep(
     host_state = jax.device_get(state)
     for i, (c, d) in enumerate(zip(configs, dirs, strict=True)):
         metrics = read_metrics(d) if d is not None else _as_arrays(history[i], columns)
-        evals_mask = np.isfinite(metrics.get("eval/return", np.array([])))
-        returns = metrics["eval/return"][evals_mask] if evals_mask.any() else np.array([])
+        evals = _evals_from_metrics(metrics)
+        returns = evals["return"]
         steps_done = int(metrics["env_steps"][-1]) if len(metrics.get("env_steps", [])) else 0
         run_state = _run(host_state, i)
         results.append(
@@ -457,10 +455,7 @@ def sweep(
                 c,
                 run_state,
                 metrics,
-                {
-                    "env_steps": metrics["env_steps"][evals_mask] if evals_mask.any() else np.array([]),
-                    "return": returns,
-                },
+                evals,
                 d,
                 deterministic_policy(trainer, run_state),
                 trainer.networks,
