@@ -285,7 +285,9 @@ class MjxPhysics:
 
     def __init__(self, task: MujocoEnv):
         self.task = task
-        self.model: mjx.Model = mjx.put_model(task.mj_model)
+        # mjx's default device is jax.devices()[0], which is process 0's in a multi-process run.
+        self.device = jax.local_devices()[0]
+        self.model: mjx.Model = mjx.put_model(task.mj_model, device=self.device)
         self._rne = "cfrc_ext" in task.fields
 
     def reset(self, qpos: jax.Array, qvel: jax.Array, key: jax.Array, qacc_warmstart: jax.Array | None = None) -> State:
@@ -335,7 +337,7 @@ class MjxPhysics:
         (Gymnasium's reset observation shows the noisy, unnormalized one).
         """
         qpos = jnp.asarray(qpos, jnp.float32)
-        data = mjx.make_data(self.model)
+        data = mjx.make_data(self.model, device=self.device)
         data = data.replace(qpos=qpos, qvel=jnp.asarray(qvel, jnp.float32))
         if not self.task.reset_forward:
             return data
