@@ -73,6 +73,21 @@ class Samples:
     ret: jax.Array  # advantage + value: the value target
 
 
+def pmean_packed(tree: Any, axis: str) -> Any:
+    """``jax.lax.pmean(tree, axis)``, the leaves of each dtype packed into one vector."""
+    leaves, treedef = jax.tree.flatten(tree)
+    out: list[Any] = list(leaves)
+    for dtype in sorted({x.dtype for x in leaves}, key=str):
+        idx = [i for i, x in enumerate(leaves) if x.dtype == dtype]
+        flat = jax.lax.pmean(jnp.concatenate([jnp.ravel(leaves[i]) for i in idx]), axis)
+        offset = 0
+        for i in idx:
+            size = leaves[i].size
+            out[i] = flat[offset : offset + size].reshape(leaves[i].shape)
+            offset += size
+    return jax.tree.unflatten(treedef, out)
+
+
 @dataclasses.dataclass(frozen=True)
 class Context:
     """What an update rule may use: the config, the networks, and the device axis.
@@ -88,8 +103,12 @@ class Context:
 
     def mean(self, tree: Any) -> Any:
         """The mean over devices of every leaf (each device's value is a mean over
-        equal-sized shares, so this is the mean over the whole batch)."""
-        return jax.lax.pmean(tree, self.axis) if self.axis else tree
+        equal-sized shares, so this is the mean over the whole batch).
+
+        The leaves travel as one flat vector per dtype: one collective, not one per
+        leaf, which is what a cross-process collective costs (docs/DISTRIBUTED.md).
+        """
+        return pmean_packed(tree, self.axis) if self.axis else tree
 
     def observe(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
         return observe(self.cfg.normalize_observations, stats, obs)
