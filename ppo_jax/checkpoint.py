@@ -6,7 +6,9 @@ rebuilt from the template on restore, since orbax refuses to write them.
 Each save is atomic: orbax writes into a temporary directory and renames it
 when it is complete, so a process killed during a write (``kill -9``
 included; ``tests/test_crash.py`` does it) leaves the previous checkpoint the
-latest loadable one. Each checkpoint carries a small JSON record
+latest loadable one. With several processes (:mod:`ppo_jax.distributed`)
+every process saves and restores its share of the state into the same
+directory, which all of them must see. Each checkpoint carries a small JSON record
 (:meth:`Checkpointer.metadata`), e.g. the device count it was saved from.
 """
 
@@ -28,6 +30,14 @@ class CheckpointError(RuntimeError):
 def _payload(state: Any) -> dict[str, Any]:
     leaves = jax.tree.leaves(state)
     return {f"leaf_{i:05d}": leaf for i, leaf in enumerate(leaves) if np.size(leaf) > 0}
+
+
+def _target(leaf: Any) -> Any:
+    """Where ``leaf`` is restored: its own sharding if it has one (with several processes each
+    restores its share), else the default device. Never the saved layout, which names the
+    devices of the run that saved it (another process count, another machine)."""
+    sharding = getattr(leaf, "sharding", None)
+    return sharding if sharding is not None else jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
 
 class Checkpointer:
@@ -59,7 +69,9 @@ class Checkpointer:
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}; was the run saved (it saves at the end)?")
         leaves, treedef = jax.tree.flatten(template)
-        abstract = {k: jax.ShapeDtypeStruct(np.shape(v), v.dtype) for k, v in _payload(template).items()}
+        abstract = {
+            k: jax.ShapeDtypeStruct(np.shape(v), v.dtype, sharding=_target(v)) for k, v in _payload(template).items()
+        }
         try:
             restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except (ValueError, KeyError, FileNotFoundError) as err:

@@ -96,9 +96,23 @@ class TrainConfig:
     iterations_per_chunk: int = 10
     """Training iterations run by one call of the compiled chunk (host syncs in between)."""
     num_devices: int | None = None
-    """Devices to split the env batch over (each steps num_envs/num_devices envs; gradients
-    are averaged); ``None``: as many local devices as divide the sizes. On a CPU, ppo_jax
-    exposes one host device per core (see ``ppo_jax/__init__.py``)."""
+    """Devices of each process to split the env batch over (each of the run's devices steps
+    num_envs/(its device count) envs; gradients are averaged); ``None``: as many local devices
+    as divide the sizes. On a CPU, ppo_jax exposes one host device per core (see
+    ``ppo_jax/__init__.py``)."""
+
+    # ---- several processes (hosts), on jax.distributed (docs/DISTRIBUTED.md)
+    coordinator_address: str | None = None
+    """``HOST:PORT`` of process 0, where the processes of a multi-process run meet (the same on
+    every process); ``None``: one process, or what a cluster launcher (SLURM's ``srun``) sets."""
+    num_processes: int | None = None
+    """Processes of a multi-process run (the same on every process); the env batch is split
+    over all their devices. ``None``: one, or the cluster launcher's count."""
+    process_id: int | None = None
+    """This process's id, 0 to num_processes-1 (process 0 writes the logs and prints);
+    ``None``: one process, or the cluster launcher's id."""
+    distributed_timeout: float = 300.0
+    """Seconds a process waits for every process to join before it gives up with a message."""
 
     # ---- optimisation (traced: one compiled program serves every value)
     learning_rate: float | None = None
@@ -255,6 +269,10 @@ HOST_FIELDS = (
     "seed",
     "iterations_per_chunk",
     "num_devices",
+    "coordinator_address",
+    "num_processes",
+    "process_id",
+    "distributed_timeout",
     "eval_every",
     "num_eval_envs",
     "checkpoint_every",
@@ -351,6 +369,7 @@ def _validate(c: TrainConfig) -> None:
             f"num_devices={c.num_devices} must divide num_envs={c.num_envs} and the minibatch size "
             f"{c.minibatch_size} (num_envs*unroll_length/num_minibatches); change num_envs or num_devices"
         )
+    _validate_launch(c)
     for name in ("eval_every", "checkpoint_every"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
@@ -405,6 +424,41 @@ def _validate(c: TrainConfig) -> None:
         f"num_devices={c.num_devices} with backend='native': the native backend steps every env from one "
         "device with a threaded mujoco.batch (which uses every core); drop --num-devices or use 1",
     )
+
+
+def _validate_launch(c: TrainConfig) -> None:
+    """The multi-process settings (:mod:`ppo_jax.distributed`)."""
+    if c.num_processes is not None and (not isinstance(c.num_processes, int) or c.num_processes < 1):
+        raise ValueError(f"num_processes={c.num_processes!r} must be a positive integer, e.g. 2")
+    if c.process_id is not None:
+        top = f"0 to {c.num_processes - 1}" if c.num_processes else "0 to num_processes-1"
+        if (
+            not isinstance(c.process_id, int)
+            or c.process_id < 0
+            or (c.num_processes and c.process_id >= c.num_processes)
+        ):
+            raise ValueError(
+                f"process_id={c.process_id!r} is out of range"
+                + (f" for num_processes={c.num_processes}" if c.num_processes else "")
+                + f"; give each process its own id from {top}"
+            )
+    if c.coordinator_address is not None:
+        host, _, port = c.coordinator_address.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(
+                f"coordinator_address={c.coordinator_address!r} must be HOST:PORT, process 0's address and a "
+                "free port, e.g. 10.0.0.1:12345 (127.0.0.1:12345 on one machine)"
+            )
+    if not (c.distributed_timeout > 0 and math.isfinite(c.distributed_timeout)):
+        raise ValueError(f"distributed_timeout={c.distributed_timeout!r} must be > 0 seconds, e.g. 300")
+    per_process = 1 if c.backend == "native" else c.num_devices
+    if c.num_processes and c.num_processes > 1 and per_process is not None:
+        n = per_process * c.num_processes
+        if c.num_envs % n or c.minibatch_size % n:
+            raise ValueError(
+                f"{c.num_processes} processes x {per_process} device(s) = {n} devices must divide num_envs={c.num_envs} "
+                f"and the minibatch size {c.minibatch_size}; change num_envs, num_devices or num_processes"
+            )
 
 
 _SMALL_BATCH: dict[str, Any] = dict(

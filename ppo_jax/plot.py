@@ -41,9 +41,9 @@ AXIS_COLUMNS = ("iteration", "env_steps", "wall_s")
 #: seeds of one setting: the seed itself; where and how the run is written and shown
 #: (``run_name``, ``output_dir``, ``resume``, ``progress``, ``checkpoint_every``); how
 #: often and on how many episodes it is measured (``eval_every``, ``num_eval_envs``); when
-#: the host syncs (``iterations_per_chunk``); and how the batch is split over devices
-#: (``num_devices``: gradients, advantage and observation statistics are averaged over
-#: all of them, so the update is the same). ``total_timesteps`` is ignored too unless
+#: the host syncs (``iterations_per_chunk``); and how the batch is split over devices and
+#: processes (``num_devices``, the launch settings: gradients, advantage and observation
+#: statistics are averaged over all of them, so the update is the same). ``total_timesteps`` is ignored too unless
 #: ``anneal_lr`` is on (then it sets the learning-rate schedule): a longer run of one
 #: setting is the same experiment, and seeds are compared over the steps all of them cover.
 IGNORED_FIELDS = (
@@ -58,6 +58,10 @@ IGNORED_FIELDS = (
     "num_eval_envs",
     "iterations_per_chunk",
     "num_devices",
+    "coordinator_address",
+    "num_processes",
+    "process_id",
+    "distributed_timeout",
     "wandb",
     "wandb_project",
 )

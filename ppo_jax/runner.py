@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ppo_jax import distributed
 from ppo_jax.checkpoint import Checkpointer, CheckpointError
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.evaluation import make_evaluator, make_policy
@@ -108,6 +109,11 @@ class _Signals:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
+    def take(self) -> int | None:
+        """The signal held (and no longer held), or ``None``."""
+        signum, self._pending = self._pending, None
+        return signum
+
     def _handle(self, signum: int, frame: Any) -> None:
         if self._holding:
             self._pending = signum
@@ -131,7 +137,7 @@ def _writable(directory: Path, what: str) -> Path:
     """``directory``, created if missing; raises ``ValueError`` if it cannot be written."""
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / ".ppo_jax_write_test"
+        probe = directory / f".ppo_jax_write_test_{jax.process_index()}"
         probe.write_text("")
         probe.unlink()
     except OSError as err:
@@ -143,9 +149,12 @@ def _writable(directory: Path, what: str) -> Path:
 
 
 def _new_run_dir(cfg: TrainConfig) -> Path:
-    name = cfg.run_name or f"{cfg.env}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+    # Process 0's clock names the run for every process.
+    name = cfg.run_name or distributed.broadcast_str(f"{cfg.env}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir = Path(cfg.output_dir) / name
-    if run_dir.is_dir() and any(run_dir.iterdir()):
+    held = run_dir.is_dir() and any(run_dir.iterdir())
+    distributed.barrier("ppo_jax: run directory checked")  # by every process before any writes to it
+    if held:
         raise FileExistsError(
             f"run directory {run_dir} already holds a run; pass --resume {run_dir} to continue it, "
             f"or choose another --run-name"
@@ -306,10 +315,11 @@ def _device_change(saved: Mapping[str, Any], trainer: Trainer) -> str | None:
     before, now = saved.get("num_devices"), len(trainer.devices)
     if before is None or before == now:
         return None
+    how = f"pass --num-devices {before}" if jax.process_count() == 1 else f"run it on {before} devices in all"
     return (
         f"the checkpoint was saved from {before} device(s) and the run goes on with {now}: each device "
         "draws its own actions and minibatches, so from here the random streams differ from those of "
-        f"an uninterrupted run (the algorithm does not); pass --num-devices {before} to continue it bit for bit"
+        f"an uninterrupted run (the algorithm does not); {how} to continue it bit for bit"
     )
 
 
@@ -421,7 +431,8 @@ class _Saves:
 
     def save(self, state: TrainState) -> None:
         if self.checkpointer is not None:
-            self.checkpointer.save(int(state.iteration), state, {"num_devices": self.num_devices})
+            record = {"num_devices": self.num_devices, "num_processes": jax.process_count()}
+            self.checkpointer.save(int(state.iteration), state, record)
             self.last = int(state.iteration)
         self._time = time.perf_counter()
 
@@ -430,7 +441,7 @@ class _Saves:
         why = f"interrupted by {err.args[0]}" if isinstance(err, Interrupted) else "interrupted"
         if self.checkpointer is None:
             return f"{why}: nothing saved (no output directory)"
-        if all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params)):
+        if all(np.isfinite(x).all() for x in jax.tree.leaves(distributed.to_host(state.params))):
             if int(state.iteration) != self.last:
                 self.save(state)
             return f"{why}: saved iteration {int(state.iteration)}; continue with --resume {run_dir}"
@@ -444,8 +455,17 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     ``progress_fn(env_steps, metrics)`` is called after every compiled chunk
     with the chunk's last iteration's metrics (``train/``, ``episode/``,
     ``env/`` prefixes) and, when one ran, the evaluation (``eval/``).
+
+    With several processes (``cfg``'s launch settings, or a cluster launcher; see
+    :mod:`ppo_jax.distributed`) every process calls this: process 0 writes the logs,
+    ``log``s and shows the progress bar, every process writes its share of each
+    checkpoint and calls ``progress_fn``, and each gets the whole final state.
     """
     check_wandb(cfg)
+    distributed.initialize(cfg)
+    primary = distributed.is_primary()
+    if not primary:
+        log = lambda _: None  # noqa: E731
     run_dir, saved = _open_run_dir(cfg)
     resuming = saved is not None
     trainer = make_train(cfg)
@@ -469,8 +489,8 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     else:
         state = jax.jit(trainer.init)(init_key)
     state = trainer.place(state)  # the env batch split over trainer.devices
-    if run_dir is not None:
-        (run_dir / "config.json").write_text(cfg.to_json())
+    if run_dir is not None and primary:  # without the launch settings, which are each process's own
+        (run_dir / "config.json").write_text(cfg.replace(**dict.fromkeys(distributed.LAUNCH_FIELDS)).to_json())
 
     # ---- compile the chunk and the evaluator
     t0 = time.perf_counter()
@@ -482,14 +502,19 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
         f"{cfg.env} ({cfg.algo}): compiled the training chunk in {compile_s:.1f}s and the evaluator in "
         f"{time.perf_counter() - t0:.1f}s ({cfg.num_envs} envs x {cfg.unroll_length} steps, "
         f"{cfg.iterations_per_chunk} iterations per chunk"
-        f"{f', on {len(trainer.devices)} devices' if len(trainer.devices) > 1 else ''})"
+        f"{f', on {len(trainer.devices)} devices' if len(trainer.devices) > 1 else ''}"
+        f"{f' of {jax.process_count()} processes' if jax.process_count() > 1 else ''})"
     )
 
     # ---- logs
     start_iteration = int(state.iteration)
     metric_names = sorted(chunk.out_info[1])
     columns = ["iteration", "env_steps", "wall_s", *metric_names, *EVAL_COLUMNS]
-    logger = _MetricsLog(run_dir, columns, start_iteration if resuming else None, cfg) if run_dir is not None else None
+    logger = (
+        _MetricsLog(run_dir, columns, start_iteration if resuming else None, cfg)
+        if run_dir is not None and primary
+        else None
+    )
     history = _History(columns, logger)
     remaining = max(0, math.ceil((cfg.num_iterations - start_iteration) / cfg.iterations_per_chunk))
     evals = [evaluator(state)] if remaining else []
@@ -501,15 +526,17 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             )
 
     # ---- the loop: a chunk, its checks, its evaluation, its rows, a checkpoint when due
-    bar = _progress_bar(cfg, remaining)
+    bar = _progress_bar(cfg, remaining) if primary else None
     wall0 = time.perf_counter()
     saves = _Saves(cfg, checkpointer, len(trainer.devices), start_iteration if resuming else -1)
     last_episode_return = math.nan
 
     with _Signals() as signals:
         try:
-            for c in range(remaining):
-                with signals.deferred():  # a signal stops the run between chunks, with its rows logged
+            # Signals are held throughout and act between chunks, once every process knows of
+            # them (a process that stopped alone would leave the others in a collective).
+            with signals.deferred(reraise=False):
+                for c in range(remaining):
                     it0 = int(state.iteration)
                     state, metrics = chunk(state)  # donates its input: a signal must not land in between
                     metrics = jax.device_get(metrics)
@@ -529,7 +556,11 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
                     if finished.any():
                         last_episode_return = float(np.asarray(metrics["episode/return"])[finished][-1])
                     iteration = int(state.iteration)
-                    if not is_last and saves.due(iteration):
+                    # One small collective per chunk: any process's signal, process 0's clock.
+                    flags = distributed.agree([signals.take() or 0, saves.due(iteration)])
+                    if flags[:, 0].any():
+                        raise Interrupted(int(flags[:, 0][flags[:, 0] > 0][0]))
+                    if not is_last and flags[0, 1]:
                         saves.save(state)
                     if bar is not None:
                         bar.update(cfg.steps_per_chunk)
@@ -537,8 +568,10 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
                         bar.set_postfix(_progress_fields(rate, last_episode_return, metrics, evals), refresh=False)
                     if progress_fn is not None:
                         progress_fn(iteration * cfg.batch_size, {**{k: float(v[-1]) for k, v in metrics.items()}, **ev})
-            with signals.deferred():
                 saves.save(state)
+            signum = signals.take()  # one that came during the last save: the run is saved and done
+            if signum is not None:
+                raise Interrupted(signum)
         except KeyboardInterrupt as err:
             with signals.deferred(reraise=False):  # a second Ctrl-C or SIGTERM does not cut the save
                 log("\n" + saves.on_interrupt(state, err, run_dir))
@@ -553,7 +586,8 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
 
     wall = time.perf_counter() - wall0
     steps = (int(state.iteration) - start_iteration) * cfg.batch_size
-    metrics_out = read_metrics(run_dir) if run_dir is not None else history.arrays()
+    metrics_out = read_metrics(run_dir) if run_dir is not None and primary else history.arrays()
+    state = distributed.to_host(state)  # whole on every process
     if len(evals) > 1:
         log(
             f"first evaluation return {evals[0]['eval/return']:.2f} -> last {evals[-1]['eval/return']:.2f} "

@@ -250,6 +250,13 @@ def sweep(
     ``cfg.total_timesteps`` may be raised). ``progress_fn(env_steps, total)`` is
     called after every chunk with each run's env steps so far.
     """
+    from ppo_jax.distributed import launch_settings
+
+    if launch_settings(cfg) and cfg.num_processes != 1:
+        raise ValueError(
+            "a sweep runs in one process (its runs share one program there); drop --coordinator-address, "
+            "--num-processes and --process-id, or train one run on several processes with ppo_jax.train"
+        )
     if resume is not None:
         sweep_dir = Path(resume)
         if not (sweep_dir / SWEEP_FILE).exists():

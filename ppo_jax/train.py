@@ -71,6 +71,7 @@ def parse(argv: Sequence[str]):
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from ppo_jax import distributed
     from ppo_jax.checkpoint import CheckpointError
     from ppo_jax.runner import TrainingDiverged, run
 
@@ -90,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt as err:  # saved; the runner said where (128 + the signal, as a shell reports it)
         return 128 + getattr(err, "signum", 2)
-    if result.run_dir is not None:
+    if result.run_dir is not None and distributed.is_primary():
         print(f"run directory: {result.run_dir}")
     return 0
 

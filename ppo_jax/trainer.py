@@ -11,7 +11,9 @@ steps its slice of the env batch and updates on its slice of every (mini)batch;
 the algorithm averages gradients and statistics across devices
 (:meth:`~ppo_jax.algos.base.Context.mean`), so the parameters stay identical
 everywhere and an update is that of the whole batch. The train state keeps its
-global shapes, so checkpoints do not depend on the device count.
+global shapes, so checkpoints do not depend on the device count. Several
+processes (:mod:`ppo_jax.distributed`) are the same program: the mesh then
+holds every process's devices, and the collectives cross processes.
 """
 
 from __future__ import annotations
@@ -133,10 +135,16 @@ def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
 
 
 def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
-    """The devices of ``cfg.num_devices`` (``None``: as many local devices as give each
-    a whole share of the envs and of each minibatch); refuses more than are visible.
-    The native backend runs on one CPU device (refused elsewhere)."""
+    """The devices the run splits its env batch over: ``cfg.num_devices`` local devices of
+    each process (``None``: as many as give each device of the run a whole share of the envs
+    and of each minibatch), process by process; refuses more than are visible. The native
+    backend runs on one CPU device per process (refused elsewhere).
+
+    With several processes (:mod:`ppo_jax.distributed`) every process returns the same
+    tuple, its own devices among the others'.
+    """
     available = jax.local_devices()
+    processes = jax.process_count()
     if cfg.backend == "native":
         if available[0].platform != "cpu":
             raise ValueError(
@@ -146,18 +154,27 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
         # One device; the mujoco.batch threads use the cores. A host callback inside a
         # shard_map over host devices deadlocks with one PJRT thread per device, and with
         # three it ran no faster than one device (docs/BENCHMARKS.md, native backend).
-        return tuple(available[:1])
-    n = len(available) if cfg.num_devices is None else cfg.num_devices
-    if n > len(available):
-        raise ValueError(
-            f"num_devices={n} but only {len(available)} {available[0].platform} devices are visible; "
-            f"use num_devices={len(available)} or fewer"
-        )
-    if cfg.num_devices is None:  # the largest count that divides the sizes
-        while n > 1 and (cfg.num_envs % n or cfg.minibatch_size % n):
-            n -= 1
+        n = 1
+    else:
+        n = len(available) if cfg.num_devices is None else cfg.num_devices
+        if n > len(available):
+            raise ValueError(
+                f"num_devices={n} but only {len(available)} {available[0].platform} devices are visible"
+                f"{' to each process' if processes > 1 else ''}; use num_devices={len(available)} or fewer"
+            )
+        if cfg.num_devices is None:  # the largest count that divides the sizes
+            while n > 1 and (cfg.num_envs % (n * processes) or cfg.minibatch_size % (n * processes)):
+                n -= 1
     # An explicit count that does not divide the sizes is refused by TrainConfig's validation.
-    return tuple(available[:n])
+    if processes == 1:
+        return tuple(available[:n])
+    devices = tuple(d for p in range(processes) for d in [d for d in jax.devices() if d.process_index == p][:n])
+    if cfg.num_envs % len(devices) or cfg.minibatch_size % len(devices):
+        raise ValueError(
+            f"{processes} processes x {n} device(s) = {len(devices)} devices must divide num_envs={cfg.num_envs} "
+            f"and the minibatch size {cfg.minibatch_size}; change num_envs, num_devices or the process count"
+        )
+    return devices
 
 
 def scale_rewards(

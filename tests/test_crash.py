@@ -2,7 +2,7 @@
 one checkpoint interval and the resumed run ends bit for bit where an uninterrupted one
 does, a kill during a checkpoint write leaves the previous one loadable, an output
 directory that cannot be written is refused before anything compiles, and a checkpoint
-records the device count it was saved from."""
+records the device and process counts it was saved from."""
 
 from __future__ import annotations
 
@@ -180,7 +180,7 @@ def test_the_checkpoint_records_the_device_count_and_a_resume_on_another_says_wh
     ppo_jax.train(cfg, log=lambda _: None)
     ck = Checkpointer(tmp_path / "two" / "checkpoints")
     try:
-        assert ck.metadata() == {"num_devices": 2}
+        assert ck.metadata() == {"num_devices": 2, "num_processes": 1}
     finally:
         ck.close()
     lines: list[str] = []

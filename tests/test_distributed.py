@@ -1,0 +1,188 @@
+"""Training over two processes on localhost (jax.distributed, CPU gloo collectives): the
+same parameters as one process with two host devices at the same global batch, a resume,
+a signal to one process stopping both, and launch settings that cannot work."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from test_cli import TINY, cli
+from test_crash import logged_iterations, wait_for
+
+from ppo_jax import TrainConfig
+from ppo_jax.checkpoint import Checkpointer
+from ppo_jax.runner import load, read_metrics
+
+BATCH = 64  # TINY: 8 envs x 8 steps, 2 iterations per chunk
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def env_with(subprocess_env: dict[str, str], host_devices: int) -> dict[str, str]:
+    """The environment of a process with ``host_devices`` host devices (this process's
+    XLA_FLAGS name its own count, which ppo_jax would keep)."""
+    flags = [f for f in subprocess_env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
+    return {**subprocess_env, "XLA_FLAGS": " ".join(flags), "PPO_JAX_HOST_DEVICES": str(host_devices)}
+
+
+def launch(args: list[str], env: dict[str, str], processes: int = 2, port: int | None = None) -> list[subprocess.Popen]:
+    """``processes`` train commands that meet at a coordinator on localhost, each with one host device."""
+    port = free_port() if port is None else port
+    return [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ppo_jax.train",
+                *args,
+                "--coordinator-address",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                str(processes),
+                "--process-id",
+                str(i),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env_with(env, 1),
+        )
+        for i in range(processes)
+    ]
+
+
+def finish(procs: list[subprocess.Popen], timeout: float = 300) -> list[tuple[int, str, str]]:
+    out = []
+    for p in procs:
+        try:
+            stdout, stderr = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+        out.append((p.returncode, stdout, stderr))
+    return out
+
+
+def assert_same_state(a, b) -> None:
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+
+
+def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_bit(tmp_path, subprocess_env):
+    one = [*TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "4", "--checkpoint-minutes", "0"]
+    # The reference: one process, two host devices, 8 iterations (checkpoints at 4 and 8).
+    reference = subprocess.Popen(
+        [sys.executable, "-m", "ppo_jax.train", *one, "--run-name", "one", "--num-devices", "2"]
+        + ["--total-timesteps", str(8 * BATCH)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env_with(subprocess_env, 2),
+    )
+    # Two processes of one host device each, to iteration 4, then resumed to 8.
+    results = finish(launch([*one, "--run-name", "two", "--total-timesteps", str(4 * BATCH)], subprocess_env))
+    for rc, _, stderr in results:
+        assert rc == 0, stderr
+    (_, out0, _), (_, out1, _) = results
+    assert "on 2 devices of 2 processes" in out0 and "evaluation at 0 env steps" in out0
+    assert "evaluation" not in out1 and "run directory" not in out1, "process 1 printed what process 0 reports"
+    run = tmp_path / "two"
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["process_id"] is None and saved["num_processes"] is None, "config.json kept a process's launch"
+    ck = Checkpointer(run / "checkpoints")
+    assert ck.metadata() == {"num_devices": 2, "num_processes": 2}
+    ck.close()
+    halfway = load(run).state
+
+    results = finish(launch(["--resume", str(run), "--total-timesteps", str(8 * BATCH)], subprocess_env))
+    for rc, _, stderr in results:
+        assert rc == 0, stderr
+    assert "resumed" in results[0][1]
+    rc, _, stderr = finish([reference])[0]
+    assert rc == 0, stderr
+
+    ref_ck = Checkpointer(tmp_path / "one" / "checkpoints")
+    assert_same_state(halfway, ref_ck.restore(halfway, step=4))
+    ref_ck.close()
+    assert_same_state(load(run).state, load(tmp_path / "one").state)
+    two, ref = read_metrics(run), read_metrics(tmp_path / "one")
+    np.testing.assert_array_equal(two["iteration"], np.arange(9))  # one row each, from process 0 only
+    for k in ref:
+        if k.startswith(("train/", "episode/", "rollout/")):
+            np.testing.assert_array_equal(two[k], ref[k], err_msg=k)
+
+
+def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path, subprocess_env):
+    args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--total-timesteps", str(10**9)]
+    procs = launch([*args, "--output-dir", str(tmp_path), "--run-name", "term"], subprocess_env)
+    run = tmp_path / "term"
+    wait_for(lambda: logged_iterations(run) >= 20, procs[0])
+    procs[1].send_signal(signal.SIGTERM)  # process 1 only: process 0 must learn of it and stop too
+    results = finish(procs, timeout=120)
+    assert [rc for rc, _, _ in results] == [143, 143], [e for _, _, e in results]
+    ck = Checkpointer(run / "checkpoints")
+    saved = ck.latest_step()
+    ck.close()
+    assert "interrupted by SIGTERM: saved iteration" in results[0][1]
+    assert int(read_metrics(run)["iteration"][-1]) == saved, "the logs and the checkpoint disagree"
+
+
+def test_an_unreachable_coordinator_and_a_missing_process_end_with_a_message(tmp_path, subprocess_env):
+    args = [*TINY, "--output-dir", str(tmp_path), "--distributed-timeout", "3"]
+    port = free_port()
+    for pid, says in ((1, "process 1 could not join the coordinator at"), (0, "not every process joined it")):
+        t0 = time.monotonic()
+        out = cli(
+            [*args, "--coordinator-address", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(pid)],
+            env_with(subprocess_env, 1),
+            timeout=120,
+        )
+        assert out.returncode == 2, out.stderr[-2000:]
+        assert says in out.stderr and "--distributed-timeout" in out.stderr
+        assert time.monotonic() - t0 < 60
+    assert not any(Path(tmp_path).iterdir()), "a process that never joined wrote something"
+
+
+@pytest.mark.parametrize(
+    "settings,pattern",
+    [
+        (dict(num_processes=2, process_id=2), r"process_id=2 is out of range for num_processes=2; .* from 0 to 1"),
+        (dict(process_id=-1), "process_id=-1 is out of range"),
+        (dict(num_processes=0), "num_processes=0 must be a positive integer"),
+        (dict(coordinator_address="localhost"), "must be HOST:PORT"),
+        (dict(num_processes=3, num_devices=1), r"3 processes x 1 device\(s\) = 3 devices must divide num_envs=8"),
+        (dict(distributed_timeout=0.0), "distributed_timeout=0.0 must be > 0"),
+    ],
+)
+def test_launch_settings_that_cannot_work_are_refused(settings, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=2, **settings)
+
+
+def test_the_command_line_refuses_a_process_id_out_of_range(subprocess_env):
+    out = cli(
+        [*TINY, "--coordinator-address", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], subprocess_env
+    )
+    assert out.returncode == 2 and "process_id=2 is out of range for num_processes=2" in out.stderr
+
+
+def test_a_sweep_refuses_launch_settings():
+    from ppo_jax.sweep import sweep
+
+    cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=2, output_dir=None)
+    with pytest.raises(ValueError, match="a sweep runs in one process"):
+        sweep(cfg.replace(num_processes=2, process_id=0, coordinator_address="127.0.0.1:1"), seeds=2)
