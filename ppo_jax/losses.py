@@ -10,12 +10,14 @@ import jax.numpy as jnp
 
 
 def normalize_advantages(advantages: jax.Array, eps: float = 1e-8, axis_name: str | None = None) -> jax.Array:
-    """Zero mean, unit standard deviation over all entries (with ``axis_name``,
-    inside ``shard_map``: over the entries of every device, all of the same size)."""
-    mean = advantages.mean()
+    """Zero mean, unit standard deviation along the last axis: over all entries of
+    ``[N]``, over each row of ``[M, N]`` (e.g. PPO's minibatches, one collective pair for
+    all of them). With ``axis_name`` (inside ``shard_map``): over the entries of every
+    device, all of the same size."""
+    mean = advantages.mean(axis=-1, keepdims=True)
     if axis_name is not None:
         mean = jax.lax.pmean(mean, axis_name)
-    var = jnp.square(advantages - mean).mean()
+    var = jnp.square(advantages - mean).mean(axis=-1, keepdims=True)
     if axis_name is not None:
         var = jax.lax.pmean(var, axis_name)
     return (advantages - mean) / (jnp.sqrt(var) + eps)

@@ -1,5 +1,5 @@
-"""A2C and TRPO against independent references: the A2C loss and RMSprop step by
-hand, conjugate gradient against ``numpy.linalg.solve``, the Fisher-vector product
+"""The algorithms against independent references: the A2C loss and RMSprop step by
+hand, PPO's epochs of minibatch steps against a plain loop, conjugate gradient against ``numpy.linalg.solve``, the Fisher-vector product
 against the Fisher matrix built in numpy, the trust region of the line search, and
 each algorithm's 2-device update against the 1-device one."""
 
@@ -228,6 +228,56 @@ def test_rejected_step_leaves_the_policy_unchanged():
     assert float(m["line_search_accepted"]) == 0.0
     for a, b in zip(jax.tree.leaves(unchanged), jax.tree.leaves(params["policy"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# --------------------------------------------------------------------------- PPO
+
+
+def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one():
+    """Two epochs of four minibatches against a plain loop: each epoch's permutation (the
+    epoch's key, as the learner splits it), each minibatch's advantages normalised over that
+    minibatch in numpy, ``losses.ppo_loss``'s gradient, clipping and Adam, one step at a time."""
+    cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=4, update_epochs=2)
+    networks = make_networks(cfg, 2, -np.ones(2), np.ones(2))
+    ctx = Context(cfg, networks, None, 1)
+    params, stats, samples = fake_samples(ctx, 64, jax.random.PRNGKey(5))
+    hp = ppo.Hyperparams.from_config(cfg)
+    learner = ppo.make_learner(ctx)
+    key = jax.random.PRNGKey(1)
+    got, _, metrics = jax.jit(lambda p, o: learner.update(p, o, samples, stats, hp, hp.learning_rate, key))(
+        params, learner.init(params)
+    )
+    assert float(metrics["minibatch_updates"]) == 8
+
+    def loss(p, mb, adv):
+        mean, log_std = ctx.policy(p["policy"], stats, mb.obs)
+        return losses.ppo_loss(
+            networks.box.log_prob(mean, log_std, mb.raw_action),
+            mb.log_prob,
+            adv,
+            ctx.value(p["value"], stats, mb.obs),
+            mb.value,
+            mb.ret,
+            networks.box.entropy(log_std),
+            cfg.clip_eps,
+            cfg.vf_coef,
+            cfg.ent_coef,
+        )[0]
+
+    opt = ppo.optimizer(jnp.float32(cfg.max_grad_norm), cfg.adam_eps)
+    ref, state = params, opt.init(params)
+    for epoch_key in jax.random.split(key, cfg.update_epochs):
+        perm = np.asarray(jax.random.permutation(epoch_key, 64))
+        for rows in perm.reshape(4, 16):
+            mb = jax.tree.map(lambda x: x[rows], samples)
+            a = np.asarray(mb.advantage, np.float64)
+            adv = jnp.asarray((a - a.mean()) / (a.std() + 1e-8), jnp.float32)
+            grads = jax.grad(loss)(ref, mb, adv)
+            updates, state = opt.update(grads, state, ref)
+            ref = jax.tree.map(lambda p, u: p - cfg.learning_rate * u, ref, updates)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(params), strict=True))
 
 
 # --------------------------------------------------------------------------- devices

@@ -64,6 +64,10 @@ def test_normalize_advantages():
     a = np.array([1.0, 2.0, 3.0, 10.0], np.float32)
     z = np.asarray(losses.normalize_advantages(a))
     np.testing.assert_allclose(z, (a - a.mean()) / a.std(), rtol=1e-5)
+    rows = np.random.default_rng(0).normal(2.0, 3.0, (4, 16)).astype(np.float32)  # e.g. 4 minibatches
+    z = np.asarray(losses.normalize_advantages(rows))
+    ref = (rows - rows.mean(1, keepdims=True)) / rows.std(1, keepdims=True)
+    np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-6)
 
 
 def test_gaussian_density_entropy_and_tanh_jacobian_against_numpy():

@@ -69,7 +69,7 @@ def make_learner(ctx: Context) -> Learner:
     def update(params: Params, opt_state, samples: Samples, stats, hp: Hyperparams, lr, key):
         del key  # one step on the whole batch: nothing to shuffle
         (_, metrics), grads = jax.value_and_grad(lambda p: loss(ctx, p, samples, stats, hp), has_aux=True)(params)
-        grads, metrics = ctx.mean(grads), ctx.mean(metrics)
+        grads, metrics = ctx.mean((grads, metrics))  # one collective for both
         updates, opt_state = optimizer(hp.max_grad_norm, hp.rmsprop_alpha, eps).update(grads, opt_state, params)
         params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
         return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}

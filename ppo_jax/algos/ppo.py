@@ -51,15 +51,15 @@ def optimizer(max_grad_norm: jax.Array, adam_eps: float) -> optax.GradientTransf
 
 
 def loss(ctx: Context, params: Params, mb: Samples, stats: RunningStats, hp: Hyperparams):
-    """``-(L_CLIP - c1 L_VF + c2 H)`` on one minibatch and its metrics."""
+    """``-(L_CLIP - c1 L_VF + c2 H)`` on one minibatch (advantages already normalised
+    where the config says so, see :func:`epoch`) and its metrics."""
     cfg = ctx.cfg
     mean, log_std = ctx.policy(params["policy"], stats, mb.obs)
     values = ctx.value(params["value"], stats, mb.obs)
-    adv = losses.normalize_advantages(mb.advantage, axis_name=ctx.axis) if cfg.normalize_advantages else mb.advantage
     return losses.ppo_loss(
         log_prob=ctx.networks.box.log_prob(mean, log_std, mb.raw_action),
         old_log_prob=mb.log_prob,
-        advantages=adv,
+        advantages=mb.advantage,
         values=values,
         old_values=mb.value,
         returns=mb.ret,
@@ -74,7 +74,7 @@ def loss(ctx: Context, params: Params, mb: Samples, stats: RunningStats, hp: Hyp
 def sgd_step(ctx: Context, params: Params, opt_state: Any, mb: Samples, stats: RunningStats, hp: Hyperparams, lr):
     """One Adam step on the whole minibatch (every device's share of it)."""
     (_, metrics), grads = jax.value_and_grad(functools.partial(loss, ctx), has_aux=True)(params, mb, stats, hp)
-    grads, metrics = ctx.mean(grads), ctx.mean(metrics)
+    grads, metrics = ctx.mean((grads, metrics))  # one collective for both
     updates, opt_state = optimizer(hp.max_grad_norm, ctx.cfg.adam_eps).update(grads, opt_state, params)
     params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}
@@ -98,8 +98,14 @@ def minibatch_step(ctx: Context, stats, hp, lr, carry, mb: Samples):
 
 
 def epoch(ctx: Context, samples: Samples, stats, hp: Hyperparams, lr, carry, key):
-    """One pass over ``samples`` in shuffled minibatches; stops the next epochs past ``target_kl``."""
+    """One pass over ``samples`` in shuffled minibatches; stops the next epochs past ``target_kl``.
+
+    Each minibatch's advantages are normalised over that minibatch (every device's share
+    of it), all minibatches at once: two collectives per epoch, not two per minibatch.
+    """
     mbs = base.shuffled_minibatches(ctx, samples, key)
+    if ctx.cfg.normalize_advantages:
+        mbs = mbs.replace(advantage=losses.normalize_advantages(mbs.advantage, axis_name=ctx.axis))
     params, opt_state, stopped = carry
     step = functools.partial(minibatch_step, ctx, stats, hp, lr)
     (params, opt_state, _), (m, applied) = jax.lax.scan(step, (params, opt_state, stopped), mbs)

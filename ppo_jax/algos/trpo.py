@@ -152,7 +152,7 @@ def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: Runni
         return ctx.mean(jnp.mean(losses.gaussian_kl(mean0, log_std0, mean, log_std)))
 
     objective0, grad = jax.value_and_grad(local_objective)(theta0)
-    objective0, grad = ctx.mean(objective0), ctx.mean(grad)  # the whole batch's, on every device
+    objective0, grad = ctx.mean((objective0, grad))  # the whole batch's, on every device (one collective)
     fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean)
     direction, residual = conjugate_gradient(fvp, grad, ctx.cfg.cg_max_steps)
     curvature = jnp.vdot(direction, fvp(direction))
@@ -183,7 +183,7 @@ def value_step(ctx: Context, stats, lr, carry, mb: Samples):
     value_params, opt_state = carry
     value_loss = lambda p: jnp.mean(jnp.square(mb.ret - ctx.value(p, stats, mb.obs)))
     loss, grads = jax.value_and_grad(value_loss)(value_params)
-    loss, grads = ctx.mean(loss), ctx.mean(grads)
+    loss, grads = ctx.mean((loss, grads))  # one collective for both
     updates, opt_state = optax.scale_by_adam(eps=ctx.cfg.adam_eps).update(grads, opt_state, value_params)
     value_params = jax.tree.map(lambda p, u: p - lr * u, value_params, updates)
     return (value_params, opt_state), (loss, optax.global_norm(grads))
