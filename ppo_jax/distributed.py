@@ -138,6 +138,21 @@ class _watchdog:
         self._timer.cancel()
 
 
+class ProcessLost(RuntimeError):
+    """Another process of a multi-process run stopped (a collective with it failed)."""
+
+
+def lost_peer(err: BaseException) -> bool:
+    """Whether ``err`` is a collective that failed because another process went away (gloo
+    and NCCL report it as a runtime error; ``multihost_utils`` re-raises it as ``ValueError``)."""
+    if not is_multiprocess():
+        return False
+    text = str(err)
+    return isinstance(err, jax.errors.JaxRuntimeError) or any(
+        k in text for k in ("Gloo", "NCCL", "Connection reset", "Connection closed", "heartbeat")
+    )
+
+
 def is_multiprocess() -> bool:
     return jax.process_count() > 1
 
@@ -197,4 +212,4 @@ def to_host(tree: Any) -> Any:
     return jax.tree.map(local, tree)
 
 
-__all__ = ["LAUNCH_FIELDS", "agree", "barrier", "broadcast_str", "initialize", "is_primary", "to_host"]
+__all__ = ["LAUNCH_FIELDS", "ProcessLost", "agree", "barrier", "broadcast_str", "initialize", "is_primary", "to_host"]

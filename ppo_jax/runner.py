@@ -530,6 +530,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     wall0 = time.perf_counter()
     saves = _Saves(cfg, checkpointer, len(trainer.devices), start_iteration if resuming else -1)
     last_episode_return = math.nan
+    lost = False
 
     with _Signals() as signals:
         try:
@@ -576,12 +577,26 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             with signals.deferred(reraise=False):  # a second Ctrl-C or SIGTERM does not cut the save
                 log("\n" + saves.on_interrupt(state, err, run_dir))
             raise
+        except (jax.errors.JaxRuntimeError, ValueError) as err:
+            if not distributed.lost_peer(err):
+                raise
+            lost = True
+            kept = (
+                f"the last checkpoint (iteration {saves.last}) in {checkpointer.directory} is intact; "
+                f"continue with --resume {run_dir}"
+                if checkpointer is not None and saves.last >= 0
+                else "nothing was saved"
+            )
+            raise distributed.ProcessLost(
+                f"a collective with the other processes failed, so another process of the run has stopped "
+                f"(see its output); {kept}. ({str(err).splitlines()[0]})"
+            ) from err
         finally:
             if bar is not None:
                 bar.close()
             if logger is not None:
                 logger.close()
-            if checkpointer is not None:
+            if checkpointer is not None and not lost:  # closing syncs with the other processes
                 checkpointer.close()
 
     wall = time.perf_counter() - wall0

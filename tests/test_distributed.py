@@ -1,6 +1,7 @@
 """Training over two processes on localhost (jax.distributed, CPU gloo collectives): the
 same parameters as one process with two host devices at the same global batch, a resume,
-a signal to one process stopping both, and launch settings that cannot work."""
+a signal to one process stopping both, a killed process ending the other with a message,
+and launch settings that cannot work."""
 
 from __future__ import annotations
 
@@ -139,6 +140,32 @@ def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path
     ck.close()
     assert "interrupted by SIGTERM: saved iteration" in results[0][1]
     assert int(read_metrics(run)["iteration"][-1]) == saved, "the logs and the checkpoint disagree"
+
+
+def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_path, subprocess_env):
+    args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--checkpoint-every", "20"]
+    procs = launch(
+        [*args, "--output-dir", str(tmp_path), "--run-name", "lost", "--total-timesteps", str(10**9)], subprocess_env
+    )
+    run = tmp_path / "lost"
+    ckpt = run / "checkpoints"
+    wait_for(lambda: ckpt.is_dir() and any(p.name.isdigit() and int(p.name) >= 40 for p in ckpt.iterdir()), procs[0])
+    procs[1].kill()  # SIGKILL: nothing of process 1 runs any more
+    t0 = time.monotonic()
+    rc, _, stderr = finish(procs[:1], timeout=120)[0]
+    procs[1].wait()
+    assert rc == 1, stderr[-2000:]
+    assert time.monotonic() - t0 < 30, "process 0 waited for the lost process"
+    assert "another process of the run has stopped" in stderr and "--resume" in stderr
+    ck = Checkpointer(ckpt)
+    kept = ck.latest_step()
+    ck.close()
+    assert f"the last checkpoint (iteration {kept})" in stderr
+    results = finish(launch(["--resume", str(run), "--total-timesteps", str((kept + 4) * BATCH)], subprocess_env))
+    for rc, _, stderr in results:
+        assert rc == 0, stderr[-2000:]
+    assert f"resumed {run} at iteration {kept}" in results[0][1]
+    assert int(read_metrics(run)["iteration"][-1]) == kept + 4
 
 
 def test_an_unreachable_coordinator_and_a_missing_process_end_with_a_message(tmp_path, subprocess_env):
