@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -66,10 +67,18 @@ def initialize(cfg: TrainConfig) -> None:
         # raises ValueError when there is none; RuntimeError means JAX already runs in this
         # process (a notebook), which a cluster launch does not do before training.
         try:
-            with _watchdog(None, cfg.distributed_timeout, None):
+            with _watchdog(None, cfg.distributed_timeout, None), warnings.catch_warnings():
+                # A Kubernetes pod without the kubernetes package warns; one process it is.
+                warnings.filterwarnings("ignore", message=".*Kubernetes environment detected.*")
                 jax.distributed.initialize(initialization_timeout=_runtime_timeout(cfg))
         except (ValueError, RuntimeError):
             return
+        except Exception as err:  # a launcher was detected, but asking it failed
+            raise ValueError(
+                f"jax.distributed's detection of a cluster launcher failed ({type(err).__name__}: {err}); "
+                "pass --num-processes 1 to train in one process, or give --coordinator-address, "
+                "--num-processes and --process-id"
+            ) from err
         return
     try:
         with _watchdog(cfg.coordinator_address, cfg.distributed_timeout, cfg.process_id):
@@ -119,8 +128,9 @@ class _watchdog:
                 "--process-id from 0 to N-1 (or raise --distributed-timeout)"
             )
         else:
+            who = "this process" if self.process_id is None else f"process {self.process_id}"
             what = (
-                f"process {self.process_id} could not join {where} within {self.timeout:g} s; "
+                f"{who} could not join {where} within {self.timeout:g} s; "
                 "is process 0 running, is HOST:PORT its address as the other hosts see it, and is the port "
                 "open? (or raise --distributed-timeout)"
             )

@@ -127,6 +127,31 @@ def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_
             np.testing.assert_array_equal(two[k], ref[k], err_msg=k)
 
 
+def test_without_launch_flags_a_slurm_step_is_detected(tmp_path, subprocess_env):
+    """What ``srun`` sets for a 2-task step on one node: jax.distributed's own detection
+    finds the processes, with no launch flag given."""
+    args = [*TINY, "--output-dir", str(tmp_path), "--run-name", "slurm", "--total-timesteps", str(2 * BATCH)]
+    port = free_port()
+    procs = []
+    for i in range(2):
+        slurm = dict(SLURM_JOB_ID="4242", SLURM_STEP_NODELIST="localhost", SLURM_NTASKS="2", SLURM_PROCID=str(i))
+        env = {**env_with(subprocess_env, 1), **slurm, "SLURM_LOCALID": str(i), "JAX_COORDINATOR_PORT": str(port)}
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "ppo_jax.train", *args],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+        )
+    results = finish(procs)
+    for rc, _, stderr in results:
+        assert rc == 0, stderr[-2000:]
+    assert "on 2 devices of 2 processes" in results[0][1]
+    np.testing.assert_array_equal(read_metrics(tmp_path / "slurm")["iteration"], np.arange(3))
+
+
 def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path, subprocess_env):
     args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--total-timesteps", str(10**9)]
     procs = launch([*args, "--output-dir", str(tmp_path), "--run-name", "term"], subprocess_env)
