@@ -112,7 +112,8 @@ class TrainConfig:
     """This process's id, 0 to num_processes-1 (process 0 writes the logs and prints);
     ``None``: one process, or the cluster launcher's id."""
     distributed_timeout: float = 300.0
-    """Seconds a process waits for every process to join before it gives up with a message."""
+    """Seconds a process waits for every process to join before it gives up with a message;
+    also, up to 100, how long a silent process may go before the others count it as lost."""
 
     # ---- optimisation (traced: one compiled program serves every value)
     learning_rate: float | None = None

@@ -70,7 +70,9 @@ def initialize(cfg: TrainConfig) -> None:
             with _watchdog(None, cfg.distributed_timeout, None), warnings.catch_warnings():
                 # A Kubernetes pod without the kubernetes package warns; one process it is.
                 warnings.filterwarnings("ignore", message=".*Kubernetes environment detected.*")
-                jax.distributed.initialize(initialization_timeout=_runtime_timeout(cfg))
+                jax.distributed.initialize(
+                    initialization_timeout=_runtime_timeout(cfg), heartbeat_timeout_seconds=_heartbeat(cfg)
+                )
         except (ValueError, RuntimeError):
             return
         except Exception as err:  # a launcher was detected, but asking it failed
@@ -88,6 +90,7 @@ def initialize(cfg: TrainConfig) -> None:
                 num_processes=cfg.num_processes,
                 process_id=cfg.process_id,
                 initialization_timeout=_runtime_timeout(cfg),
+                heartbeat_timeout_seconds=_heartbeat(cfg),
             )
     except ValueError as err:  # something is missing and no launcher set it
         missing = [k for k in LAUNCH_FIELDS if k not in given]
@@ -103,6 +106,14 @@ def initialize(cfg: TrainConfig) -> None:
             f"cannot start jax.distributed ({err}); in Python, call ppo_jax.train with the launch settings "
             "before any other JAX computation, or use the command line"
         ) from err
+
+
+def _heartbeat(cfg: TrainConfig) -> int:
+    """Seconds without a heartbeat after which the runtime counts a process as lost (JAX's
+    default, 100, or ``distributed_timeout`` if shorter): a collective that is not a gloo
+    or NCCL call (orbax's barriers while a checkpoint is written) learns only this way
+    that the other process is gone."""
+    return max(1, min(100, int(cfg.distributed_timeout)))
 
 
 def _runtime_timeout(cfg: TrainConfig) -> int:

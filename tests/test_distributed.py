@@ -168,7 +168,19 @@ def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path
 
 
 def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_path, subprocess_env):
-    args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--checkpoint-every", "20"]
+    # A short heartbeat: a kill that lands while orbax writes a checkpoint is noticed in its
+    # barrier only when the heartbeat times out (JAX's default 100 s).
+    args = [
+        *TINY,
+        "--eval-every",
+        "0",
+        "--checkpoint-minutes",
+        "0",
+        "--checkpoint-every",
+        "20",
+        "--distributed-timeout",
+        "15",
+    ]
     procs = launch(
         [*args, "--output-dir", str(tmp_path), "--run-name", "lost", "--total-timesteps", str(10**9)], subprocess_env
     )
@@ -180,7 +192,7 @@ def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_
     rc, _, stderr = finish(procs[:1], timeout=120)[0]
     procs[1].wait()
     assert rc == 1, stderr[-2000:]
-    assert time.monotonic() - t0 < 30, "process 0 waited for the lost process"
+    assert time.monotonic() - t0 < 50, "process 0 waited for the lost process past its heartbeat"
     assert "another process of the run has stopped" in stderr and "--resume" in stderr
     ck = Checkpointer(ckpt)
     kept = ck.latest_step()
