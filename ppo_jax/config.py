@@ -454,12 +454,18 @@ def _validate_launch(c: TrainConfig) -> None:
         raise ValueError(f"distributed_timeout={c.distributed_timeout!r} must be > 0 seconds, e.g. 300")
     per_process = 1 if c.backend == "native" else c.num_devices
     if c.num_processes and c.num_processes > 1 and per_process is not None:
-        n = per_process * c.num_processes
-        if c.num_envs % n or c.minibatch_size % n:
-            raise ValueError(
-                f"{c.num_processes} processes x {per_process} device(s) = {n} devices must divide num_envs={c.num_envs} "
-                f"and the minibatch size {c.minibatch_size}; change num_envs, num_devices or num_processes"
-            )
+        check_device_split(c, c.num_processes, per_process)
+
+
+def check_device_split(c: TrainConfig, processes: int, per_process: int) -> None:
+    """Refuses ``processes x per_process`` devices that do not divide the env batch and each
+    minibatch (here for given settings; again by the trainer for detected ones)."""
+    n = processes * per_process
+    if c.num_envs % n or c.minibatch_size % n:
+        raise ValueError(
+            f"{processes} processes x {per_process} device(s) = {n} devices must divide num_envs={c.num_envs} "
+            f"and the minibatch size {c.minibatch_size}; change num_envs, num_devices or num_processes"
+        )
 
 
 _SMALL_BATCH: dict[str, Any] = dict(

@@ -40,8 +40,12 @@ def launch_settings(cfg: TrainConfig) -> dict[str, Any]:
     return {k: getattr(cfg, k) for k in LAUNCH_FIELDS if getattr(cfg, k) is not None}
 
 
+def _flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
+
+
 def _flags(settings: dict[str, Any]) -> str:
-    return " ".join(f"--{k.replace('_', '-')} {v}" for k, v in settings.items())
+    return " ".join(f"{_flag(k)} {v}" for k, v in settings.items())
 
 
 def initialize(cfg: TrainConfig) -> None:
@@ -98,7 +102,7 @@ def initialize(cfg: TrainConfig) -> None:
             raise ValueError(f"cannot start jax.distributed with {_flags(given)}: {err}") from err
         raise ValueError(
             f"a multi-process run needs --coordinator-address HOST:PORT, --num-processes N and --process-id I "
-            f"on every process (got {_flags(given)}; missing {', '.join('--' + k.replace('_', '-') for k in missing)}), "
+            f"on every process (got {_flags(given)}; missing {', '.join(map(_flag, missing))}), "
             f"unless a cluster launcher such as SLURM's srun sets the missing ones ({err})"
         ) from err
     except RuntimeError as err:
@@ -165,11 +169,11 @@ class ProcessLost(RuntimeError):
 
 def lost_peer(err: BaseException) -> bool:
     """Whether ``err`` is a collective that failed because another process went away (gloo
-    and NCCL report it as a runtime error; ``multihost_utils`` re-raises it as ``ValueError``)."""
-    if not is_multiprocess():
-        return False
+    and NCCL report it as a runtime error, ``multihost_utils`` re-raises it as ``ValueError``;
+    either names the library or the lost connection). Other errors, an out-of-memory one
+    say, are not."""
     text = str(err)
-    return isinstance(err, jax.errors.JaxRuntimeError) or any(
+    return is_multiprocess() and any(
         k in text for k in ("Gloo", "NCCL", "Connection reset", "Connection closed", "heartbeat")
     )
 

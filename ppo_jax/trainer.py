@@ -33,7 +33,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 import envs
 from ppo_jax import algos
 from ppo_jax.algos.base import Context, Hyperparams, Metrics, Params, Samples, current_learning_rate
-from ppo_jax.config import TrainConfig
+from ppo_jax.config import TrainConfig, check_device_split
 from ppo_jax.gae import compute_gae
 from ppo_jax.networks import Networks, make_networks
 from ppo_jax.normalize import RunningStats
@@ -168,13 +168,9 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     # An explicit count that does not divide the sizes is refused by TrainConfig's validation.
     if processes == 1:
         return tuple(available[:n])
-    devices = tuple(d for p in range(processes) for d in [d for d in jax.devices() if d.process_index == p][:n])
-    if cfg.num_envs % len(devices) or cfg.minibatch_size % len(devices):
-        raise ValueError(
-            f"{processes} processes x {n} device(s) = {len(devices)} devices must divide num_envs={cfg.num_envs} "
-            f"and the minibatch size {cfg.minibatch_size}; change num_envs, num_devices or the process count"
-        )
-    return devices
+    check_device_split(cfg, processes, n)  # the count may come from a cluster launcher
+    each = [[d for d in jax.devices() if d.process_index == p][:n] for p in range(processes)]
+    return tuple(d for devices in each for d in devices)
 
 
 def scale_rewards(
