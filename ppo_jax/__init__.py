@@ -7,16 +7,21 @@
 >>> ppo_jax.evaluate(result, backend="mjx").mean_return
 
 Process-wide settings. Importing ``ppo_jax`` (which every entry point and
-script does first) changes two environment variables, and only if they are
-not set already and JAX's backends have not started:
+script does first) configures the JAX CPU backend of this process, if it has
+not started yet, and leaves ``os.environ`` as it found it, so a child process
+gets only the settings its own environment asks for:
 
-- ``PJRT_NPROC=1``: XLA:CPU's LAPACK thread pool can deadlock MJX's Newton
-  solver at large batches with more than one PJRT thread; one is also faster.
-- ``XLA_FLAGS += --xla_force_host_platform_device_count=N``, ``N`` the cores
-  this process may use (or ``$PPO_JAX_HOST_DEVICES``): XLA:CPU runs one
-  batched MJX step on one core, and one host device per core lets the trainer
-  split the env batch over the cores (``TrainConfig.num_devices``). A device
-  count already in ``XLA_FLAGS`` is kept.
+- ``jax_num_cpu_devices = N`` (JAX's own option), ``N`` the cores this process
+  may use, or ``$PPO_JAX_HOST_DEVICES``: XLA:CPU runs one batched MJX step on
+  one core, and one host device per core lets the trainer split the env batch
+  over the cores (``TrainConfig.num_devices``). A count the environment gives
+  JAX itself (``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``, or
+  ``JAX_NUM_CPU_DEVICES``) is kept.
+- one PJRT CPU thread (``PJRT_NPROC=1``, which XLA reads when the CPU client is
+  created): XLA:CPU's LAPACK thread pool can deadlock MJX's Newton solver at
+  large batches with more than one, and one is also faster. The variable is set
+  only while JAX creates its CPU client and removed again; a ``PJRT_NPROC`` the
+  environment sets is used as it is.
 
 Nothing else in the package changes process state at import time; the
 command-line entry points also turn on JAX's persistent compilation cache
@@ -25,7 +30,7 @@ command-line entry points also turn on JAX's persistent compilation cache
 
 import os as _os
 
-_os.environ.setdefault("PJRT_NPROC", "1")
+import jax as _jax
 
 
 def _host_devices() -> int:
@@ -39,10 +44,37 @@ def _host_devices() -> int:
         return _os.cpu_count() or 1
 
 
-if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
-    _os.environ["XLA_FLAGS"] = (
-        _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_host_devices()}"
-    ).strip()
+def _configure_cpu_backend() -> None:
+    """The two settings of the module docstring, for a CPU backend that has not started."""
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return  # JAX already runs (a notebook that used it first): its settings stand
+    explicit = "xla_force_host_platform_device_count" in _os.environ.get("XLA_FLAGS", "")
+    if not explicit and "JAX_NUM_CPU_DEVICES" not in _os.environ:
+        _jax.config.update("jax_num_cpu_devices", _host_devices())
+    factory = xla_bridge._backend_factories.get("cpu")
+    if factory is None or "PJRT_NPROC" in _os.environ:
+        return
+
+    def make_cpu_client(*args, **kwargs):
+        _os.environ["PJRT_NPROC"] = "1"
+        try:
+            return factory.factory(*args, **kwargs)
+        finally:
+            _os.environ.pop("PJRT_NPROC", None)
+
+    xla_bridge.register_backend_factory(
+        "cpu",
+        make_cpu_client,
+        priority=factory.priority,
+        fail_quietly=factory.fail_quietly,
+        experimental=factory.experimental,
+        c_api=factory.c_api,
+    )
+
+
+_configure_cpu_backend()
 
 
 def __getattr__(name: str):

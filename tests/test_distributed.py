@@ -6,6 +6,7 @@ and launch settings that cannot work."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -33,10 +34,9 @@ def free_port() -> int:
 
 
 def env_with(subprocess_env: dict[str, str], host_devices: int) -> dict[str, str]:
-    """The environment of a process with ``host_devices`` host devices (this process's
-    XLA_FLAGS name its own count, which ppo_jax would keep)."""
-    flags = [f for f in subprocess_env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
-    return {**subprocess_env, "XLA_FLAGS": " ".join(flags), "PPO_JAX_HOST_DEVICES": str(host_devices)}
+    """The environment of a process with ``host_devices`` host devices. ``subprocess_env`` is
+    this test process's, which imported ppo_jax: its own device settings must not reach the child."""
+    return {**subprocess_env, "PPO_JAX_HOST_DEVICES": str(host_devices)}
 
 
 def launch(args: list[str], env: dict[str, str], processes: int = 2, port: int | None = None) -> list[subprocess.Popen]:
@@ -250,3 +250,21 @@ def test_a_sweep_refuses_launch_settings():
     cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=2, output_dir=None)
     with pytest.raises(ValueError, match="a sweep runs in one process"):
         sweep(cfg.replace(num_processes=2, process_id=0, coordinator_address="127.0.0.1:1"), seeds=2)
+
+
+def test_importing_ppo_jax_leaves_the_environment_of_child_processes_alone(subprocess_env):
+    # This process imported ppo_jax (two host devices on this machine's cores) and started JAX.
+    assert "host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
+    assert os.environ.get("PJRT_NPROC") == subprocess_env.get("PJRT_NPROC")  # as the test was started
+    probe = "import os, ppo_jax, jax; print(len(jax.devices()), os.environ.get('PJRT_NPROC'))"
+    for asked in ("1", "3"):
+        env = {k: v for k, v in subprocess_env.items() if k != "PJRT_NPROC"}
+        out = subprocess.run(
+            [sys.executable, "-c", probe], env={**env, "PPO_JAX_HOST_DEVICES": asked}, capture_output=True, text=True
+        )
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == [asked, "None"], f"PPO_JAX_HOST_DEVICES={asked}: {out.stdout}"
+    # A count the child's own XLA_FLAGS give JAX wins over PPO_JAX_HOST_DEVICES.
+    env = {**subprocess_env, "XLA_FLAGS": "--xla_force_host_platform_device_count=3", "PPO_JAX_HOST_DEVICES": "1"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.split()[0] == "3", out.stdout + out.stderr
