@@ -347,7 +347,7 @@ def _argv(args: CompareArgs) -> list[str]:
     if args.total_timesteps:
         out += ["--total-timesteps", str(args.total_timesteps)]
     if args.quick:
-        out += ["--quick", "True"]
+        out += ["--quick"]
     return out
 
 

@@ -1,4 +1,4 @@
-"""Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...]``.
+"""Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...] [--FLAG | --no-FLAG ...]``.
 
 Defaults come from the preset of the algorithm (``--algo``, default ppo) on the
 task (``ppo_jax.config.PRESETS``), or, with
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import make_callable
+from ppo_jax._modules import BOOL_HELP, bool_flags, make_callable
 
 
 def _flag_value(argv: Sequence[str], flag: str) -> str | None:
@@ -64,7 +64,11 @@ def parse(argv: Sequence[str]):
         )
     with deferred_validation():
         cfg = tyro.cli(
-            TrainConfig, default=base, args=list(argv), description=__doc__, config=(tyro.conf.FlagConversionOff,)
+            TrainConfig,
+            default=base,
+            args=bool_flags(TrainConfig, argv),
+            description=f"{__doc__}\n{BOOL_HELP}",
+            config=(tyro.conf.FlagConversionOff,),
         )
     return cfg.replace()  # validates
 

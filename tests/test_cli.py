@@ -26,8 +26,7 @@ TINY = [
     "2",
     "--num-eval-envs",
     "4",
-    "--progress",
-    "False",
+    "--no-progress",
 ]
 
 
@@ -118,7 +117,7 @@ def test_wandb_offline_logs_every_row_into_the_run_directory(tmp_path, subproces
     """``--wandb`` with ``WANDB_MODE=offline``: no network, a run file under RUN_DIR/wandb holding
     the same rows as metrics.csv (checked on the final evaluation's value and the metric names)."""
     env = {**subprocess_env, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    args = [*TINY, "--total-timesteps", "256", "--output-dir", str(tmp_path), "--run-name", "wb", "--wandb", "True"]
+    args = [*TINY, "--total-timesteps", "256", "--output-dir", str(tmp_path), "--run-name", "wb", "--wandb"]
     out = cli(args, env)
     assert out.returncode == 0, out.stderr
     run = tmp_path / "wb"
@@ -161,3 +160,21 @@ def test_the_command_modules_are_reachable_from_the_package(subprocess_env):
         "plan",
         "write_results",
     ]
+
+
+def test_boolean_flags_take_the_forms_users_type(capsys):
+    from ppo_jax import train
+    from ppo_jax._modules import BOOL_HELP, parse_command
+    from ppo_jax.compare import CompareArgs
+    from ppo_jax.plot import PlotArgs
+
+    cfg = train.parse(["--env", "pointmass", "--no-progress", "--wandb", "--anneal-lr", "--no-normalize-advantages"])
+    assert (cfg.progress, cfg.wandb, cfg.anneal_lr, cfg.normalize_advantages) == (False, True, True, False)
+    cfg = train.parse(["--env", "pointmass", "--progress", "False", "--clip-value", "--normalize-observations", "true"])
+    assert (cfg.progress, cfg.clip_value, cfg.normalize_observations) == (False, True, True)
+    assert train.parse(["--env", "pointmass", "--anneal-lr", "--seed", "3"]).seed == 3  # a bare flag takes no value
+    assert parse_command(CompareArgs, ["--quick"]).quick and not parse_command(CompareArgs, ["--no-quick"]).quick
+    assert parse_command(PlotArgs, ["run"]).run_dirs == ("run",)
+    with pytest.raises(SystemExit):
+        train.parse(["--help"])
+    assert BOOL_HELP in " ".join(capsys.readouterr().out.split())
