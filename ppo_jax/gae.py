@@ -6,6 +6,12 @@ import jax
 import jax.numpy as jnp
 
 
+def _as_bool(flags: jax.Array) -> jax.Array:
+    """``flags`` as bools: a bool array as it is, numbers (0/1 floats or ints) ``!= 0``."""
+    flags = jnp.asarray(flags)
+    return flags if flags.dtype == jnp.bool_ else flags != 0
+
+
 def compute_gae(
     rewards: jax.Array,
     values: jax.Array,
@@ -23,7 +29,9 @@ def compute_gae(
       next_values: value of the observation that followed step ``t``; at a
         truncation, of the real final observation (not the reset one).
       terminated: the episode ended in a terminal state at step ``t``.
-      truncated: the episode was cut (time limit) at step ``t``.
+      truncated: the episode was cut (time limit) at step ``t``. Both flags may be
+        bools or numbers (float or int 0/1, as Brax and most RL code store dones):
+        any non-zero value is true.
       gamma, gae_lambda: discount and GAE lambda (may be traced).
 
     Returns:
@@ -34,6 +42,7 @@ def compute_gae(
       What ends an episode is selected away (``where``), not multiplied by zero, so a
       non-finite value at a termination does not reach any advantage.
     """
+    terminated, truncated = _as_bool(terminated), _as_bool(truncated)
     done = terminated | truncated
     deltas = rewards + gamma * jnp.where(terminated, 0.0, next_values) - values
 

@@ -71,3 +71,24 @@ def test_a_non_finite_value_at_a_termination_reaches_no_advantage(bad):
     ref_adv, ref_ret = loop_gae(rewards, values, next_values, terminated, truncated, 0.99, 0.95)
     assert np.isfinite(adv).all() and np.isfinite(ret).all()
     np.testing.assert_allclose(adv, ref_adv, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int32, np.uint8])
+def test_numeric_flags_give_the_bool_result(dtype):
+    """Dones stored as 0/1 numbers (Brax and most RL code use floats) give exactly the result
+    of the same flags as bools (eagerly and compiled), and that matches the loop reference."""
+    rng = np.random.default_rng(2)
+    T, B = 21, 4
+    rewards, values, next_values = rng.normal(size=(3, T, B)).astype(np.float32)
+    terminated = rng.random((T, B)) < 0.15
+    truncated = (rng.random((T, B)) < 0.15) & ~terminated
+    truncated[3, 2] = terminated[3, 2] = True
+    numbers = (terminated.astype(dtype), truncated.astype(dtype))
+    for gae in (compute_gae, jax.jit(compute_gae)):  # eagerly and compiled (which round differently)
+        as_bools = gae(rewards, values, next_values, terminated, truncated, 0.99, 0.95)
+        as_numbers = gae(rewards, values, next_values, *numbers, 0.99, 0.95)
+        for a, b in zip(as_numbers, as_bools, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ref_adv, ref_ret = loop_gae(rewards, values, next_values, terminated, truncated, 0.99, 0.95)
+    np.testing.assert_allclose(as_numbers[0], ref_adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(as_numbers[1], ref_ret, rtol=1e-5, atol=1e-5)
