@@ -1,14 +1,24 @@
 """Env-step throughput of one task, from the bare batched step to a whole PPO trainer, ours and Brax's.
 
     python scripts/bench.py --env halfcheetah --num-envs 256 1024 4096 [--backend mjx native] [--json PATH]
-        [--iterations N] [--iterations-per-chunk K] [--no-brax]
+        [--iterations N] [--iterations-per-chunk K] [--layout throughput|preset] [--no-brax]
 
-Everything runs in one process. For each ``--num-envs`` value the config is
-``ppo_jax.preset(env, num_envs=n, output_dir=None, progress=False)`` (with
-``iterations_per_chunk=K`` if given: it sets the timed unit, not the per-iteration work);
-``num_minibatches`` is lowered to a divisor of the per-device env count only
-where Brax's PPO needs it (Brax splits each device's envs into minibatches; a
-note is printed when that happens). The task object is built once per row and
+Everything runs in one process. Every row trains one fixed, named layout, whatever
+the task's preset says, so that a row measures one thing and stays comparable when a
+preset changes: by default ``throughput`` (:data:`THROUGHPUT`, the layout the backend
+ratios of docs/BENCHMARKS.md were measured on: PPO, 32-step unrolls, 4 epochs of 8
+minibatches, 64x64 tanh networks, observation normalisation, 10 iterations per chunk).
+For each ``--num-envs`` value n the config is ``TrainConfig(env=env, num_envs=n,
+**THROUGHPUT)`` (no logging, no run directory); ``--layout preset`` takes
+``ppo_jax.preset(env, num_envs=n)`` instead, the task's training preset, whose work
+per iteration is whatever that preset asks for. ``--iterations-per-chunk K`` sets
+``iterations_per_chunk=K``: the timed unit, not the per-iteration work.
+``num_minibatches`` is lowered to a divisor of the per-device env count only where
+Brax's PPO needs it (Brax splits each device's envs into minibatches; a note is
+printed when that happens). Every printed row and the JSON record the layout's name
+(``layout``) and its settings as they ran (``layout_settings``: the fields of
+:data:`THROUGHPUT`, read from the config, so ``--iterations-per-chunk`` and a lowered
+``num_minibatches`` show). The task object is built once per row and
 shared by all four measurements, and every measurement uses the trainer's
 devices (``trainer.devices``: ppo_jax exposes one XLA:CPU host device per
 core). With several devices, our measurements run inside ``jax.shard_map``
@@ -21,12 +31,15 @@ physics steps each; "steady state" means after compiling and one warm-up call):
 - ``backend``: the physics (``--backend``; one row per backend and env count). On
   ``native`` the trainer runs on one device (the ``mujoco.batch`` threads use the
   cores) and Brax is not run (its trainer is measured on the ``mjx`` rows).
+- ``layout``: the training layout of the row (``--layout``), its settings in the
+  JSON's ``layout_settings`` and in a line printed before the table.
 - ``raw_steps_per_s``: on ``native``, a bare host loop over the task's own
   ``mujoco.batch.Batch`` (same model, same threads): ``ctrl`` from uniform random
   actions, ``step(nstep=frame_skip)``, no JAX, no observation, no reward; the
   ceiling of anything built on that engine. ``raw_jit_steps_per_s`` is the
   wrapped step below on the native backend (the callback, observation and reward
-  included). On ``mjx``: the batched task step under ``jit`` in a ``lax.scan`` of
+  included; ``raw_jit_compile_s``, ``peak_rss_mb_after_raw_jit`` go with it). On
+  ``mjx``: the batched task step under ``jit`` in a ``lax.scan`` of
   ``cfg.unroll_length`` steps per call, wrapped exactly as the trainer wraps it
   (``envs.wrap_for_training``: time limit, auto-reset, episode statistics),
   uniform random actions in the action box, no policy. ``raw_compile_s`` is the
@@ -63,7 +76,7 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   trainer keeps); ``trainer_over_brax`` = trainer / brax (above 1: ours is faster).
 - ``peak_rss_mb``: the process's peak resident memory so far
   (``getrusage(RUSAGE_SELF).ru_maxrss``), read after the last phase of the row;
-  ``peak_rss_mb_after_{raw,rollout,trainer,brax}`` after each phase. It is a
+  ``peak_rss_mb_after_{raw,raw_jit,rollout,trainer,brax}`` after each phase. It is a
   running maximum over the whole process, so a row also carries what earlier
   rows (and phases) used.
 - ``solver``: the MJX constraint solver as ``solver:iterations:ls_iterations``
@@ -122,6 +135,44 @@ from ppo_jax.trainer import AXIS, Trainer, TrainState, make_train, resolve_devic
 Row = dict[str, Any]
 Compiled = jax.stages.Compiled
 
+#: The ``throughput`` layout: the training settings of every row unless ``--layout preset``,
+#: whatever the task's preset says. It is the layout the backend ratios in docs/BENCHMARKS.md
+#: were measured on (what the presets were before they became the published scores'
+#: settings): PPO with 32-step unrolls, 4 epochs of 8 minibatches, 64x64 tanh networks,
+#: observation normalisation, 10 iterations per compiled chunk, and PPO's defaults for the
+#: rest. ``num_envs`` comes from ``--num-envs``; the physics (solver) is the task's own.
+THROUGHPUT: dict[str, Any] = dict(
+    algo="ppo",
+    unroll_length=32,
+    num_minibatches=8,
+    update_epochs=4,
+    iterations_per_chunk=10,
+    policy_hidden=(64, 64),
+    value_hidden=(64, 64),
+    activation="tanh",
+    init_log_std=0.0,
+    state_dependent_std=False,
+    squash=False,
+    normalize_observations=True,
+    normalize_rewards=False,
+    reward_scale=1.0,
+    learning_rate=3e-4,
+    anneal_lr=False,
+    gamma=0.99,
+    gae_lambda=0.95,
+    normalize_advantages=True,
+    clip_eps=0.2,
+    clip_value=False,
+    vf_coef=0.5,
+    ent_coef=0.0,
+    max_grad_norm=0.5,
+    target_kl=None,
+    adam_eps=1e-5,
+)
+
+#: ``--layout`` names: a fixed layout's settings, or ``None`` for the task's preset.
+LAYOUTS: dict[str, dict[str, Any] | None] = {"throughput": THROUGHPUT, "preset": None}
+
 # ---------------------------------------------------------------------------- helpers
 
 
@@ -144,16 +195,20 @@ def make_config(
     iterations_per_chunk: int | None = None,
     num_devices: int | None = None,
     backend: str = "mjx",
+    layout: str = "throughput",
 ) -> tuple[TrainConfig, str | None]:
-    """The preset config, with ``num_minibatches`` lowered only if Brax (when ``brax``) could not split it.
+    """The config of ``layout`` (a name in :data:`LAYOUTS`), with ``num_minibatches`` lowered
+    only if Brax (when ``brax``) could not split it.
 
     Brax reshapes each device's ``num_envs / num_devices`` unrolls into
     ``num_minibatches`` minibatches, so that count must divide them.
     Returns the config and a note when it was changed.
     """
-    cfg = ppo_jax.preset(
-        env, num_envs=num_envs, output_dir=None, progress=False, num_devices=num_devices, backend=backend
-    )
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; known: {sorted(LAYOUTS)}")
+    common = dict(num_envs=num_envs, output_dir=None, progress=False, num_devices=num_devices, backend=backend)
+    settings = LAYOUTS[layout]
+    cfg = ppo_jax.preset(env, **common) if settings is None else TrainConfig(env=env, **common, **settings)
     if iterations_per_chunk:
         cfg = cfg.replace(iterations_per_chunk=iterations_per_chunk)
     per_device = num_envs // len(resolve_devices(cfg))
@@ -164,6 +219,31 @@ def make_config(
         f"num_minibatches {cfg.num_minibatches} -> {new}: Brax needs it to divide the {per_device} envs of each device"
     )
     return cfg.replace(num_minibatches=new), note
+
+
+def layout_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """The settings of :data:`THROUGHPUT`'s fields as ``cfg`` has them (what a row ran with)."""
+    return {name: getattr(cfg, name) for name in THROUGHPUT}
+
+
+def describe_layout(name: str, settings: dict[str, Any]) -> str:
+    """One line: the layout's name and the settings that set its per-iteration work."""
+    s = settings
+    return (
+        f"layout {name}: {s['algo']}, unroll {s['unroll_length']}, {s['update_epochs']} epochs x "
+        f"{s['num_minibatches']} minibatches, policy {'x'.join(map(str, s['policy_hidden']))} / value "
+        f"{'x'.join(map(str, s['value_hidden']))} {s['activation']}, iterations per chunk {s['iterations_per_chunk']}"
+    )
+
+
+def as_raw_jit(row: Row) -> Row:
+    """A :func:`measure_raw` row under the ``raw_jit`` names of the native rows:
+    ``raw_steps_per_s`` -> ``raw_jit_steps_per_s``, ``peak_rss_mb_after_raw`` -> ``peak_rss_mb_after_raw_jit``."""
+    renamed = {"raw_steps_per_s": "raw_jit_steps_per_s", "raw_compile_s": "raw_jit_compile_s"}
+    renamed["peak_rss_mb_after_raw"] = "peak_rss_mb_after_raw_jit"
+    if set(row) != set(renamed):
+        raise KeyError(f"measure_raw returned {sorted(row)}, expected {sorted(renamed)}")
+    return {renamed[k]: v for k, v in row.items()}
 
 
 def fresh_state(trainer: Trainer, key: jax.Array) -> TrainState:
@@ -507,13 +587,16 @@ def measure(
     iterations_per_chunk: int | None = None,
     num_devices: int | None = None,
     backend: str = "mjx",
+    layout: str = "throughput",
 ) -> Row:
     """Every measurement of one backend and env count; raises on failure."""
     native = backend == "native"
     brax = brax and not native
-    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend)
+    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
     if note:
         print(f"[{env} {num_envs}] {note}", flush=True)
+    settings = layout_settings(cfg)
+    print(f"[{env} {num_envs}] {describe_layout(layout, settings)}", flush=True)
     task = envs.make(cfg.env, backend=backend, **cfg.env_kwargs)
     t0 = time.perf_counter()
     trainer = make_train(cfg, task)
@@ -527,8 +610,11 @@ def measure(
         "num_envs": num_envs,
         "num_devices": n_dev,
         "solver": solver_name(task),
+        "layout": layout,
+        "layout_settings": settings,
         "num_minibatches": cfg.num_minibatches,
         "unroll_length": cfg.unroll_length,
+        "update_epochs": cfg.update_epochs,
         "steps_per_chunk": cfg.steps_per_chunk,
         "timed_env_steps": iterations * cfg.steps_per_chunk,
     }
@@ -538,8 +624,7 @@ def measure(
         ("trainer", lambda: measure_trainer(trainer, key, iterations, build_s)),
     ]
     if native:
-        raw_jit = lambda: {f"{k[:3]}_jit{k[3:]}": v for k, v in measure_raw(trainer, task, key, calls).items()}  # noqa: E731
-        phases.insert(1, ("raw_jit", raw_jit))
+        phases.insert(1, ("raw_jit", lambda: as_raw_jit(measure_raw(trainer, task, key, calls))))
     stall = brax_stalls(task, num_envs // n_dev) if brax else None
     if brax and not stall:
         phases.append(("brax", lambda: measure_brax(cfg, task, n_dev, iterations)))
@@ -577,6 +662,7 @@ def header() -> str:
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     # (key, title, format)
     ("backend", "backend", "s"),
+    ("layout", "layout", "s"),
     ("num_envs", "envs", "d"),
     ("num_devices", "dev", "d"),
     ("solver", "solver", "s"),
@@ -623,7 +709,15 @@ def main() -> None:
     parser.add_argument(
         "--iterations-per-chunk",
         type=int,
-        help="training iterations per timed chunk / Brax epoch (default: the preset's)",
+        help="training iterations per timed chunk / Brax epoch (default: the layout's; throughput: 10)",
+    )
+    parser.add_argument(
+        "--layout",
+        default="throughput",
+        choices=sorted(LAYOUTS),
+        help="the training settings of every row: 'throughput' (the fixed layout the tables of "
+        "docs/BENCHMARKS.md were measured on: unroll 32, 4 epochs x 8 minibatches, 64x64 tanh) or 'preset' "
+        "(the task's training preset, whose work per iteration is that preset's)",
     )
     parser.add_argument("--num-devices", type=int, help="devices to split the batch over (default: the trainer's)")
     parser.add_argument(
@@ -643,7 +737,14 @@ def main() -> None:
         for backend in args.backend:
             rows.append(
                 measure(
-                    args.env, n, args.iterations, not args.no_brax, args.iterations_per_chunk, args.num_devices, backend
+                    args.env,
+                    n,
+                    args.iterations,
+                    not args.no_brax,
+                    args.iterations_per_chunk,
+                    args.num_devices,
+                    backend,
+                    args.layout,
                 )
             )
         print(json.dumps(rows[-1]), flush=True)  # each row as soon as it is measured
@@ -651,6 +752,8 @@ def main() -> None:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=2)
     print(f"\n{args.env}: env steps/s; peak MB is the process peak RSS so far (it only grows across rows)")
+    layouts = {describe_layout(r["layout"], r["layout_settings"]): None for r in rows}  # in order, once each
+    print("\n".join(layouts) + ("" if len(layouts) == 1 else " (rows differ: see their layout_settings)"))
     print(table(rows))
     if args.json:
         print(f"wrote {args.json}")
