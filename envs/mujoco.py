@@ -58,7 +58,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from envs import PHYSICS_OPTIONS, check_backend
-from envs.base import Env, State
+from envs.base import MAXVAL, Env, State
 
 SOLVERS: dict[str, mujoco.mjtSolver] = {
     "newton": mujoco.mjtSolver.mjSOL_NEWTON,
@@ -66,10 +66,6 @@ SOLVERS: dict[str, mujoco.mjtSolver] = {
     "pgs": mujoco.mjtSolver.mjSOL_PGS,
 }
 SOLVER_NAMES = {int(v): k for k, v in SOLVERS.items()}
-
-#: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data;
-#: both backends treat a step that reaches them as a failed one (see :class:`MjxPhysics`).
-MAXVAL = 1e10
 
 
 def asset_path(xml_file: str) -> str:
@@ -310,7 +306,12 @@ class MjxPhysics:
         obs = task._get_obs(data, jnp).astype(jnp.float32)
         reward = jnp.asarray(reward, jnp.float32)
         # A step that left the physics non-finite or beyond mjMAXVAL is undone, as on the
-        # native backend: the state before it, zero observation and reward, truncated.
+        # native backend: the state before it, that state's observation (the incoming
+        # state.obs, the last valid one), zero reward, truncated. The truncation bootstraps
+        # from V(last valid observation), not from V of a stand-in such as a zero
+        # observation; a termination would instead teach the value function that a
+        # failure of the simulator is an end with zero future reward, which the policy
+        # did not cause.
         failed = ~(
             jnp.all(jnp.abs(data.qpos) <= MAXVAL)
             & jnp.all(jnp.abs(data.qvel) <= MAXVAL)
@@ -321,7 +322,7 @@ class MjxPhysics:
         metrics = {k: keep(v, 0.0) for k, v in _float32(metrics).items()}
         return state.replace(
             physics=jax.tree.map(keep, data, data0),
-            obs=keep(obs, 0.0),
+            obs=keep(obs, state.obs),
             reward=keep(reward, 0.0),
             terminated=jnp.asarray(terminated, bool) & ~failed,
             truncated=failed,

@@ -27,11 +27,20 @@ use measured on the humanoids is 50 KB).
 
 **Failures are contained.** An environment whose simulation MuJoCo could not step
 (``mujoco.batch.SimulationError``), reset itself (MuJoCo resets data whose
-``qpos``/``qvel``/``qacc`` blow up, with a warning: seen as its clock jumping back,
-or as the bad input) or left non-finite is given back
-at its state before the step, with a zero observation and reward, ``truncated``
-(the episode ends there and the auto-reset starts a new one), and counted in the
-``physics_resets`` metric.
+``qpos``/``qvel``/``qacc`` is NaN or beyond ``mjMAXVAL``, and counts a ``mjWARN_BADQPOS``,
+``mjWARN_BADQVEL`` or ``mjWARN_BADQACC`` warning: read from the batch's per-simulation
+counters, which also catch a blow-up on the first substep from time 0, where the clock
+looks right; the clock jumping back and the bad input are kept as backstops), or left
+non-finite (its state, or its observation or reward once rounded to float32) or with
+``qpos``/``qvel`` beyond ``mjMAXVAL`` (which MuJoCo would reset on the next step) is given back
+at its state before the step, with zero reward, ``truncated`` (the episode ends there and
+the auto-reset starts a new one), and counted in the ``physics_resets`` metric. Its
+observation is that of the state it is rolled back to (the step's incoming
+``State.obs``, substituted in :meth:`NativePhysics.step`), so the truncation bootstraps
+from the value of the last valid observation, not from the value of an arbitrary
+stand-in such as a zero observation. It is a truncation, not a termination: a
+termination would teach the value function that a failure of the simulator is an end
+with zero future reward, which the policy did not cause.
 """
 
 from __future__ import annotations
@@ -52,13 +61,19 @@ import mujoco.batch
 import numpy as np
 from flax import struct
 
-from envs.base import State
-from envs.mujoco import MAXVAL
+from envs.base import MAXVAL, State
 
 #: Arena of each ``MjData`` of a persistent batch (see the module docstring).
 ARENA_BYTES = 512 * 1024
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
+
+#: The warnings MuJoCo counts when it resets a simulation whose ``qpos``, ``qvel`` or ``qacc``
+#: is bad, as indices into ``Batch.warning`` (``int32[nsim, mjNWARNING, 2]``, each simulation's
+#: ``MjData.warning``: ``lastinfo`` and ``number``; kept from call to call, zeroed by ``reset``).
+_BAD_WARNINGS = np.array(
+    [mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC], np.intp
+)
 
 
 def default_threads() -> int:
@@ -85,6 +100,12 @@ class NativeState:
     def numbers(self) -> tuple[np.ndarray, np.ndarray]:
         """Both parts as float64 numpy arrays (on the host), ``[..., nstate]`` and ``[..., n]``."""
         return _f64(np.asarray(self.integration)), _f64(np.asarray(self.before))
+
+
+def _any_row(bad: np.ndarray) -> np.ndarray:
+    """``bool[n]``: the rows of ``bool[n, k]`` with a true entry. Such rows are rare, and one
+    test of the whole array is several times cheaper than a reduction along its short rows."""
+    return bad.any(1) if bad.any() else np.zeros(len(bad), bool)
 
 
 def _f64(words: np.ndarray) -> np.ndarray:
@@ -156,13 +177,16 @@ class NativePhysics:
             jnp.asarray(action, jnp.float32),
             vmap_method="broadcast_all",
         )
-        integration, before, obs, reward, terminated, truncated, metrics = out
+        integration, before, obs, reward, terminated, failed, metrics = out
+        # A failed step keeps the observation of the state it is rolled back to, so that its
+        # truncation bootstraps from V(last valid observation) (the module docstring).
+        obs = jnp.where(failed, state.obs, obs)
         return state.replace(
             physics=NativeState(integration, before),
             obs=obs,
             reward=reward,
             terminated=terminated,
-            truncated=truncated,
+            truncated=failed,
             metrics=metrics,
         )
 
@@ -287,10 +311,12 @@ class NativePhysics:
         with self.batch(n) as b:
             b.state[:] = rows
             b.ctrl[:] = action
+            b.warning[:, _BAD_WARNINGS, 1] = 0  # so that the counters are this call's (a pooled batch keeps them)
             try:
                 b.step(nstep=self.task.frame_skip)
             except mujoco.batch.SimulationError as err:  # those simulations kept their state
                 failed[np.asarray(err.ids)] = True
+            failed |= _any_row(b.warning[:, _BAD_WARNINGS, 1] != 0)  # MuJoCo reset the simulation
             new = b.state.copy()
             derived = {f: b.bind(f).copy() for f in self._derived}
             if self.rne:
@@ -299,20 +325,23 @@ class NativePhysics:
         d = self._frame(new, derived)
         task = self.task
         reward, terminated, metrics = task._transition(prev, d, action, np)
-        obs = np.asarray(task._get_obs(d, np))
-        reward = np.broadcast_to(np.asarray(reward, np.float64), (n,)).copy()
+        with np.errstate(over="ignore"):  # a float32 overflow is caught below
+            obs = np.asarray(task._get_obs(d, np)).astype(np.float32)
+            reward = np.broadcast_to(np.asarray(reward, np.float64), (n,)).astype(np.float32)
         terminated = np.broadcast_to(np.asarray(terminated, bool), (n,)).copy()
         metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (n,)).copy() for k, v in metrics.items()}
         new_before = self._pack_before(d, n)
 
-        # MuJoCo resets a simulation whose qpos, qvel or qacc is NaN or beyond mjMAXVAL and goes
-        # on stepping it: its clock jumps back, except from time 0, where the bad input shows it.
+        # MuJoCo resets a simulation whose qpos, qvel or qacc is NaN or beyond mjMAXVAL, counts a
+        # warning (in `failed` above) and goes on stepping it. Backstops: its clock jumps back
+        # (except on the first substep from time 0), or the input was already bad.
         ts = float(self.model.opt.timestep)
         elapsed = new[:, 0] - rows[:, 0]
         unstable = failed | (np.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)
-        unstable |= ~(np.abs(rows[:, self._qpos.start : self._qvel.stop]) <= MAXVAL).all(1)
-        unstable |= ~np.isfinite(new).all(1) | ~np.isfinite(obs).all(1) | ~np.isfinite(reward)
-        if unstable.any():
+        q = slice(self._qpos.start, self._qvel.stop)
+        unstable |= _any_row(~(np.abs(rows[:, q]) <= MAXVAL)) | _any_row(~(np.abs(new[:, q]) <= MAXVAL))
+        unstable |= _any_row(~np.isfinite(new)) | _any_row(~np.isfinite(obs)) | ~np.isfinite(reward)
+        if unstable.any():  # rolled back; step() gives back the observation of the state before
             new[unstable] = rows[unstable]
             new_before[unstable] = before_numbers[unstable]
             obs[unstable] = 0.0
@@ -324,8 +353,8 @@ class NativePhysics:
         return (
             _words(new).reshape(lead + (-1,)),
             _words(new_before).reshape(lead + (-1,)),
-            obs.astype(np.float32).reshape(lead + (-1,)),
-            reward.astype(np.float32).reshape(lead),
+            obs.reshape(lead + (-1,)),
+            reward.reshape(lead),
             terminated.reshape(lead),
             unstable.reshape(lead),
             {k: v.astype(np.float32).reshape(lead) for k, v in metrics.items()},
