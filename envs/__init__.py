@@ -40,18 +40,36 @@ GYMNASIUM_IDS: dict[str, str] = {
 
 #: The physics backends of the MuJoCo tasks (see ``envs.mujoco``).
 BACKENDS = ("mjx", "native")
+#: What ``backend`` may be given as: a backend, or ``"auto"`` (see :func:`resolve_backend`).
+BACKEND_CHOICES = ("auto", *BACKENDS)
 
 #: Options of every MuJoCo task that configure its physics backend (Gymnasium's constructors do not take them).
 PHYSICS_OPTIONS = ("solver", "iterations", "ls_iterations", "threads")
 
 
 def check_backend(backend: str) -> None:
-    """Raises ``ValueError`` naming the backends for an unknown one."""
-    if backend not in BACKENDS:
+    """Raises ``ValueError`` naming the backends for an unknown one (``"auto"`` is known)."""
+    if backend not in BACKEND_CHOICES:
         raise ValueError(
-            f"unknown physics backend {backend!r}; use 'mjx' (MuJoCo's JAX port: any device, GPUs included) "
-            "or 'native' (MuJoCo's C engine: the fast one on a CPU)"
+            f"unknown physics backend {backend!r}; use 'auto' (native on a CPU, mjx on an accelerator), "
+            "'mjx' (MuJoCo's JAX port: any device, GPUs included) or 'native' (MuJoCo's C engine: the fast one on a CPU)"
         )
+
+
+def resolve_backend(backend: str) -> tuple[str, str]:
+    """``(backend, why)``: ``"auto"`` becomes ``"native"`` where JAX runs on the CPU (MuJoCo's
+    C engine is several times faster than MJX there) and ``"mjx"`` where it sees an
+    accelerator (MJX runs on it; the native engine cannot); any other backend is kept.
+    Starts JAX's backends, so with several processes call it after ``jax.distributed``."""
+    check_backend(backend)
+    if backend != "auto":
+        return backend, f"backend {backend!r} as given"
+    import jax
+
+    platform = jax.default_backend()
+    if platform == "cpu":
+        return "native", "--backend auto: JAX sees no accelerator, and MuJoCo's C engine is the fast one on a CPU"
+    return "mjx", f"--backend auto: JAX runs on {platform}, where MJX runs and MuJoCo's C engine cannot"
 
 
 def gymnasium_id(name: str) -> str:
@@ -115,13 +133,13 @@ def is_mujoco(name: str) -> bool:
 def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
     """Builds the task ``name`` on physics ``backend`` with constructor ``overrides``.
 
-    ``backend`` is ``"mjx"`` (MuJoCo's JAX port: any device, GPUs included) or
+    ``backend`` is ``"mjx"`` (MuJoCo's JAX port: any device, GPUs included),
     ``"native"`` (MuJoCo's C engine through ``mujoco.batch``: the fast one on a
-    CPU, and Gymnasium's physics exactly); pure-JAX tasks (``pointmass``) are the
+    CPU, and Gymnasium's physics exactly) or ``"auto"`` (:func:`resolve_backend`); pure-JAX tasks (``pointmass``) are the
     same on both. Raises ``ValueError`` for an unknown backend, naming the task's
     valid options for an unknown override, and listing the tasks for an unknown name.
     """
-    check_backend(backend)
+    backend = resolve_backend(backend)[0]
     check_options(name, overrides)
     cls = get_class(name)
     return cls(backend=backend, **overrides) if is_mujoco(name) else cls(**overrides)
@@ -131,6 +149,7 @@ __all__ = [
     "Env",
     "State",
     "BACKENDS",
+    "BACKEND_CHOICES",
     "PHYSICS_OPTIONS",
     "check_backend",
     "check_options",
@@ -140,6 +159,7 @@ __all__ = [
     "names",
     "options",
     "register",
+    "resolve_backend",
     "wrap_for_eval",
     "wrap_for_training",
 ]

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 Activation = Literal["tanh", "relu", "silu", "elu"]
-Backend = Literal["mjx", "native"]
+Backend = Literal["auto", "mjx", "native"]
 Algo = Literal["ppo", "a2c", "trpo"]
 
 #: Fields that become arrays in the train state (each algorithm's ``Hyperparams``
@@ -46,6 +46,7 @@ TRACED_FIELDS = (
     "gamma",
     "gae_lambda",
     "reward_scale",
+    "reward_clip",
     "clip_eps",
     "vf_coef",
     "ent_coef",
@@ -69,10 +70,12 @@ class TrainConfig:
     # ---- task
     env: str = "halfcheetah"
     """Task name (see ``envs.names()``)."""
-    backend: Backend = "mjx"
+    backend: Backend = "auto"
     """Physics of the MuJoCo tasks: ``mjx`` (MuJoCo's JAX port; runs on any device, GPUs
-    included) or ``native`` (MuJoCo's C engine through ``mujoco.batch``, stepped from inside
-    the compiled program: several times faster on a CPU, and Gymnasium's physics exactly)."""
+    included), ``native`` (MuJoCo's C engine through ``mujoco.batch``, stepped from inside
+    the compiled program: several times faster on a CPU, and Gymnasium's physics exactly) or
+    ``auto``: native where JAX sees only a CPU, mjx on an accelerator (a run resolves it when
+    it starts, says which and why, and saves the resolved one in its ``config.json``)."""
     env_kwargs: dict[str, int | float | str] = field(default_factory=dict)
     """Overrides of the task's constructor options, e.g. ``{"iterations": 2}``."""
     episode_length: int | None = None
@@ -133,6 +136,10 @@ class TrainConfig:
     normalize_rewards: bool = False
     """Divide rewards by the running standard deviation of the discounted return (Gymnasium's
     ``NormalizeReward``, SB3's ``VecNormalize``), so value targets are of order one."""
+    reward_clip: float = 10.0
+    """With ``normalize_rewards``: clip each normalised reward to ``[-reward_clip, reward_clip]``
+    (SB3's ``VecNormalize(clip_reward=10.0)``; ``inf``: no clipping, as Gymnasium's
+    ``NormalizeReward``)."""
     vf_coef: float | None = None
     """ppo, a2c: weight c1 of the value loss (0.5)."""
     ent_coef: float | None = None
@@ -160,6 +167,10 @@ class TrainConfig:
     """trpo: factor the step shrinks by at each line-search try (0.8)."""
     line_search_steps: int | None = None
     """trpo: line-search tries before the step is rejected (10)."""
+    kl_reduction: Literal["mean", "sum"] | None = None
+    """trpo: how the trust region's KL (a mean over the samples) treats the action dimensions:
+    ``mean`` averages over them too (sb3-contrib's: the Gaussian's KL divided by the action
+    size), ``sum`` sums them (the TRPO paper's: the whole Gaussian's KL); default ``mean``."""
 
     # ---- networks
     normalize_observations: bool = True
@@ -395,9 +406,15 @@ def _validate(c: TrainConfig) -> None:
             c.target_kl is not None and c.target_kl > 0,
             f"target_kl={c.target_kl} is TRPO's KL bound and must be > 0, e.g. 0.01",
         )
+        need(
+            c.kl_reduction in ("mean", "sum"),
+            f"kl_reduction={c.kl_reduction!r} must be 'mean' (sb3-contrib's: the KL averaged over the action "
+            "dimensions too) or 'sum' (the TRPO paper's: summed over them)",
+        )
     else:
         need(c.target_kl is None or c.target_kl > 0, f"target_kl={c.target_kl} must be > 0 (e.g. 0.02) or None")
     need(c.reward_scale > 0, f"reward_scale={c.reward_scale} must be > 0, e.g. 1.0")
+    need(c.reward_clip > 0, f"reward_clip={c.reward_clip} must be > 0 (inf: no clipping), e.g. 10")
     for name in ("policy_hidden", "value_hidden"):
         sizes = getattr(c, name)
         need(
@@ -417,8 +434,8 @@ def _validate(c: TrainConfig) -> None:
     envs.check_backend(c.backend)
     envs.check_options(c.env, c.env_kwargs)
     need(
-        c.backend == "native" or c.env_kwargs.get("threads") is None,
-        "env_kwargs threads is an option of the native backend; add --backend native or drop it",
+        c.backend != "mjx" or c.env_kwargs.get("threads") is None,
+        "env_kwargs threads is an option of the native backend; use --backend native (or auto on a CPU) or drop it",
     )
     need(
         c.backend != "native" or c.num_devices in (None, 1),

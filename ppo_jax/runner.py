@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs
 from ppo_jax import distributed
 from ppo_jax.checkpoint import Checkpointer, CheckpointError
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
@@ -449,6 +450,22 @@ class _Saves:
         return f"{why}: {kept}; continue with --resume {run_dir}"
 
 
+def resolve_backend(cfg: TrainConfig, log: Callable[[str], None] = lambda _: None) -> TrainConfig:
+    """``cfg`` with ``backend="auto"`` resolved (:func:`envs.resolve_backend`) for a MuJoCo
+    task, the choice ``log``-ged with its reason; other configs as they are (a pure-JAX task
+    such as pointmass keeps ``auto``: it runs the same on both)."""
+    if cfg.backend != "auto" or not envs.is_mujoco(cfg.env):  # a pure-JAX task runs the same on both
+        return cfg
+    backend, why = envs.resolve_backend(cfg.backend)
+    if backend == "native" and cfg.num_devices not in (None, 1):
+        raise ValueError(
+            f"--backend auto chose native ({why}), which steps every env from one device; "
+            f"drop --num-devices {cfg.num_devices}, or pass --backend mjx to split the envs over devices"
+        )
+    log(f"physics: {backend} ({why}; --backend mjx or native chooses)")
+    return cfg.replace(backend=backend)
+
+
 def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
     """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
 
@@ -466,6 +483,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     primary = distributed.is_primary()
     if not primary:
         log = lambda _: None  # noqa: E731
+    cfg = resolve_backend(cfg, log)
     run_dir, saved = _open_run_dir(cfg)
     resuming = saved is not None
     trainer = make_train(cfg)

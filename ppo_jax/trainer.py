@@ -179,11 +179,13 @@ def scale_rewards(
     stats: RunningStats,
     discounted_return: jax.Array,
     gamma: jax.Array,
+    clip: jax.Array | float = jnp.inf,
     axis: str | None = None,
 ) -> tuple[jax.Array, RunningStats, jax.Array]:
     """Rewards ``[T, B]`` divided by the running standard deviation of the discounted
-    return (Gymnasium's ``NormalizeReward``, SB3's ``VecNormalize(norm_reward=True)``),
-    so value targets are of order one whatever the task's reward scale.
+    return and clipped to ``[-clip, clip]`` (SB3's ``VecNormalize(norm_reward=True)``,
+    ``clip_reward=10``; Gymnasium's ``NormalizeReward`` does not clip), so value targets
+    are of order one whatever the task's reward scale.
 
     Each env's return ``G <- gamma G + r`` restarts after its episode ends (``done``);
     every ``G`` of the rollout joins ``stats`` before the rollout is scaled.
@@ -197,12 +199,13 @@ def scale_rewards(
 
     discounted_return, seen = jax.lax.scan(step, discounted_return, (reward, done))
     stats = update_stats(stats, seen[..., None], axis)
-    return reward / jnp.sqrt(stats.var[0] + 1e-8), stats, discounted_return
+    return jnp.clip(reward / jnp.sqrt(stats.var[0] + 1e-8), -clip, clip), stats, discounted_return
 
 
 def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | None = None) -> Trainer:
     """Builds the pure training functions for ``cfg`` on ``task`` (default:
-    ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``). Traces only
+    ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``; ``backend="auto"`` is
+    resolved first, and ``Trainer.config`` holds the resolved one). Traces only
     ``init``, for the train state's shapes; the chunk is traced when it is compiled.
     ``max_vmap`` caps the environments stepped in one ``jax.vmap`` (default: the
     task's ``max_vmap``; :mod:`ppo_jax.sweep` lowers it by its own vmap's width).
@@ -212,6 +215,8 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
     environments; with several, it runs only inside the chunk's ``shard_map``.
     """
     algo = algos.get(cfg.algo)
+    if cfg.backend == "auto" and envs.is_mujoco(cfg.env):
+        cfg = cfg.replace(backend=envs.resolve_backend(cfg.backend)[0])
     task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs) if task is None else task
     devices = resolve_devices(cfg)
     n_dev = len(devices)
@@ -254,7 +259,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
         reward, return_stats, discounted_return = tr.reward, state.return_stats, state.discounted_return
         if cfg.normalize_rewards:
             reward, return_stats, discounted_return = scale_rewards(
-                tr.reward, tr.terminated | tr.truncated, return_stats, discounted_return, hp.gamma, axis
+                tr.reward, tr.terminated | tr.truncated, return_stats, discounted_return, hp.gamma, hp.reward_clip, axis
             )
         advantages, returns = compute_gae(
             reward * hp.reward_scale, values, next_values, tr.terminated, tr.truncated, hp.gamma, hp.gae_lambda

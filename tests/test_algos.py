@@ -113,11 +113,14 @@ def fisher_in_numpy(params, x: np.ndarray, unravel, theta) -> np.ndarray:
     return F / len(x)
 
 
-def test_fisher_vector_product_equals_the_explicit_matrix():
+@pytest.mark.parametrize(("kl_reduction", "divisor"), [("mean", 2), ("sum", 1)])
+def test_fisher_vector_product_equals_the_explicit_matrix(kl_reduction, divisor):
+    """The summed KL's Fisher matrix; for ``"mean"`` divided by the 2 action dimensions,
+    the damping added after."""
     params, theta, unravel, distribution = linear_policy(3, 2)
     x = RNG.normal(size=(50, 3)).astype(np.float32)
-    F = fisher_in_numpy(params, x, unravel, theta)
-    fvp = trpo.fisher_vector_product(lambda th: distribution(th, x), theta, jnp.float32(0.1))
+    F = fisher_in_numpy(params, x, unravel, theta) / divisor
+    fvp = trpo.fisher_vector_product(lambda th: distribution(th, x), theta, jnp.float32(0.1), kl_reduction=kl_reduction)
     for _ in range(3):
         v = RNG.normal(size=theta.size).astype(np.float32)
         np.testing.assert_allclose(np.asarray(fvp(v)), F @ v + 0.1 * v, rtol=1e-4, atol=1e-5)
@@ -183,17 +186,20 @@ def numpy_kl(m0, s0, m1, s1) -> float:
     return float(np.mean(np.sum(s1 - s0 + (np.exp(2 * s0) + (m0 - m1) ** 2) / (2 * np.exp(2 * s1)) - 0.5, -1)))
 
 
-@pytest.mark.parametrize("target_kl", [0.01, 0.001])
-def test_accepted_trpo_step_stays_in_the_trust_region_and_improves(target_kl):
-    ctx = trpo_context(target_kl=target_kl)
+@pytest.mark.parametrize(
+    ("target_kl", "kl_reduction"), [(0.01, "mean"), pytest.param(0.001, "mean", marks=pytest.mark.slow), (0.01, "sum")]
+)
+def test_accepted_trpo_step_stays_in_the_trust_region_and_improves(target_kl, kl_reduction):
+    ctx = trpo_context(target_kl=target_kl, kl_reduction=kl_reduction)
     params, stats, samples = fake_samples(ctx, 256, jax.random.PRNGKey(1))
     hp = trpo.Hyperparams.from_config(ctx.cfg)
     new_policy, m = jax.jit(functools.partial(trpo.policy_step, ctx))(params["policy"], samples, stats, hp)
     assert float(m["line_search_accepted"]) == 1.0
     m0, s0 = ctx.policy(params["policy"], stats, samples.obs)
     m1, s1 = ctx.policy(new_policy, stats, samples.obs)
-    kl = numpy_kl(m0, s0, m1, s1)
-    assert 0 < kl <= target_kl
+    # KL(new || old) (sb3-contrib's order), for "mean" divided by the 2 action dimensions.
+    kl = numpy_kl(m1, s1, m0, s0) / (2 if kl_reduction == "mean" else 1)
+    assert 0 < kl < target_kl
     np.testing.assert_allclose(kl, float(m["kl"]), rtol=1e-3)
     # The surrogate mean(A_norm * ratio), recomputed in numpy, went up.
     adv = np.asarray(samples.advantage, np.float64)
@@ -205,6 +211,7 @@ def test_accepted_trpo_step_stays_in_the_trust_region_and_improves(target_kl):
     np.testing.assert_allclose(after - before, float(m["surrogate_gain"]), rtol=1e-2, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_rejected_step_leaves_the_policy_unchanged():
     ctx = trpo_context()
     params, stats, samples = fake_samples(ctx, 128, jax.random.PRNGKey(2))
@@ -233,6 +240,7 @@ def test_rejected_step_leaves_the_policy_unchanged():
 # --------------------------------------------------------------------------- PPO
 
 
+@pytest.mark.slow
 def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one():
     """Two epochs of four minibatches against a plain loop: each epoch's permutation (the
     epoch's key, as the learner splits it), each minibatch's advantages normalised over that
@@ -284,7 +292,7 @@ def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one():
 
 
 @pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
-@pytest.mark.parametrize("algo", ["ppo", "a2c", "trpo"])
+@pytest.mark.parametrize("algo", [pytest.param("ppo", marks=pytest.mark.slow), "a2c", "trpo"])
 def test_update_on_two_devices_equals_one_device(algo):
     """Each device holds half the samples; the averaged update is the whole batch's: the same
     parameters and the same metrics, gradient norms included (Adam and RMSprop are nearly

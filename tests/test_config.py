@@ -106,3 +106,35 @@ def test_every_field_is_traced_static_or_host_side():
     assert traced == set(TRACED_FIELDS)  # what the algorithms trace, and nothing else
     for a in algos.names():
         assert set(algos.get(a).SETTINGS) <= set(names)
+
+
+def test_backend_auto_follows_the_machine(monkeypatch):
+    """``--backend auto`` (the default): native where JAX sees only a CPU, MJX on an accelerator;
+    a run logs the choice and keeps the resolved backend in its config."""
+    import jax
+
+    import envs
+    from ppo_jax.runner import resolve_backend
+
+    assert TrainConfig().backend == "auto"
+    assert jax.default_backend() == "cpu"  # this machine
+    assert envs.resolve_backend("auto")[0] == "native"
+    assert envs.resolve_backend("mjx")[0] == "mjx" and envs.resolve_backend("native")[0] == "native"
+    logs: list[str] = []
+    cfg = resolve_backend(preset("hopper"), logs.append)
+    assert cfg.backend == "native" and TrainConfig.from_json(cfg.to_json()).backend == "native"
+    assert len(logs) == 1 and "native" in logs[0] and "auto" in logs[0] and "no accelerator" in logs[0]
+    assert resolve_backend(preset("hopper", backend="mjx"), logs.append).backend == "mjx" and len(logs) == 1
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    backend, why = envs.resolve_backend("auto")
+    assert backend == "mjx" and "gpu" in why
+    with pytest.raises(ValueError, match="threads is an option of the native backend"):
+        TrainConfig(env="hopper", backend="mjx", env_kwargs={"threads": 2})
+
+
+def test_backend_auto_on_a_cpu_refuses_several_devices_and_leaves_pure_jax_tasks_alone():
+    from ppo_jax.runner import resolve_backend
+
+    with pytest.raises(ValueError, match="--backend auto chose native.*--backend mjx"):
+        resolve_backend(preset("hopper", num_devices=2))
+    assert resolve_backend(preset("pointmass", num_devices=2)).backend == "auto"

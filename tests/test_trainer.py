@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tiered
 
 import envs
 import ppo_jax
@@ -51,7 +52,7 @@ def trainer():
     return make_train(small())
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", tiered(list(ALGOS), default=("ppo",)))
 def test_chunk_compiles_once(algo):
     trainer = make_train(small(algo))
     traces = []
@@ -98,6 +99,7 @@ def test_hyperparameters_are_traced_not_compiled_in(trainer):
     assert not leaves_equal(base.params, other.params)
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds_matches_separate_runs(trainer):
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     batched, _ = jax.jit(jax.vmap(trainer.chunk))(jax.vmap(trainer.init)(keys))
@@ -107,6 +109,7 @@ def test_vmap_over_seeds_matches_separate_runs(trainer):
             np.testing.assert_allclose(x, y[i], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_target_kl_stops_the_epochs():
     epochs, mbs = 4, 2
     free = make_train(small(update_epochs=epochs, num_minibatches=mbs))
@@ -117,7 +120,7 @@ def test_target_kl_stops_the_epochs():
     np.testing.assert_array_equal(m_capped["train/minibatch_updates"], mbs)  # one epoch, then stop
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", tiered(list(ALGOS), default=("ppo",)))
 def test_resume_equals_straight_training(tmp_path, algo):
     chunk_steps = small(algo).steps_per_chunk
     straight = ppo_jax.train(
@@ -175,7 +178,12 @@ def test_policy_maps_observations_into_the_action_box():
 
 @pytest.mark.parametrize(
     "variant",
-    [{"num_devices": 1}, {"squash": True, "state_dependent_std": True, "clip_value": True, "anneal_lr": True}],
+    [
+        {"num_devices": 1},
+        pytest.param(
+            {"squash": True, "state_dependent_std": True, "clip_value": True, "anneal_lr": True}, marks=pytest.mark.slow
+        ),
+    ],
     ids=["one-device", "squash-statestd-clipvalue-anneal"],
 )
 def test_learns_pointmass(variant):
@@ -184,6 +192,7 @@ def test_learns_pointmass(variant):
     check_learns(ppo_jax.preset("pointmass", output_dir=None, progress=False, **variant))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["a2c", "trpo"])
 def test_a2c_and_trpo_learn_pointmass(algo):
     """The same bar for A2C and TRPO, with their presets (200k env steps, on every device there is)."""
@@ -211,6 +220,7 @@ def test_learning_rate_anneals_linearly_to_zero():
     np.testing.assert_allclose(lrs, 1e-3 * (1 - np.arange(n) / n), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_behaviour_log_probs_equal_the_recomputed_ones_before_the_first_update():
     """The log-probabilities the rollout stores are those the update recomputes from the stored
     observations and samples with the same parameters: PPO's ratio is exactly 1 before its first step."""
@@ -271,7 +281,7 @@ def gae_loop(rewards, values, next_values, ends, terminal, gamma, lam):
     return adv
 
 
-@pytest.mark.parametrize("how", ["time_limit", "termination"])
+@pytest.mark.parametrize("how", tiered(["time_limit", "termination"], default=("time_limit",)))
 def test_the_trainer_bootstraps_a_time_limit_from_the_final_observation(how):
     """Episodes of 3 steps in an 8-step rollout: at a time limit the value target bootstraps from
     V(final observation [3, 1]), not from V(reset observation [0, 1]); at a termination, from nothing."""
@@ -300,3 +310,33 @@ def test_the_trainer_bootstraps_a_time_limit_from_the_final_observation(how):
     np.testing.assert_allclose(float(m["train/return_target_mean"]), final, rtol=1e-5)
     if how == "time_limit":
         assert abs(final - reset) > 100 * 1e-5 * abs(final)
+
+
+def test_normalised_rewards_are_clipped_as_vecnormalize_clips_them():
+    """``normalize_rewards``: ``clip(r / sqrt(var(G) + 1e-8), -reward_clip, reward_clip)``, SB3's
+    ``VecNormalize`` (clip_reward=10), checked against numpy on a return of tiny variance
+    with one spike; the config's ``reward_clip`` reaches the compiled program as a traced number."""
+    from ppo_jax.normalize import RunningStats
+    from ppo_jax.trainer import scale_rewards
+
+    T, B, gamma = 32, 3, 0.99
+    done = np.ones((T, B), bool)  # one-step episodes: each return is its reward
+    calm = np.full((T, B), 1e-3, np.float32)
+    spiked = calm.copy()
+    spiked[20, 1] = 5.0
+    out = {}
+    for clip in (10.0, np.inf):
+        stats, g = RunningStats.create(1), jnp.zeros(B)
+        for reward in [calm] * 10 + [spiked]:  # a return of tiny variance, then the spike
+            scaled, stats, g = scale_rewards(
+                jnp.asarray(reward), jnp.asarray(done), stats, g, jnp.float32(gamma), clip
+            )
+        out[clip] = np.asarray(scaled)
+    seen = np.concatenate([calm] * 10 + [spiked]).astype(np.float64)
+    raw = spiked / np.sqrt(np.var(seen) + 1e-8)
+    assert raw.max() > 10 > np.delete(raw.ravel(), 20 * B + 1).max()  # only the spike is clipped
+    np.testing.assert_allclose(out[10.0], np.clip(raw, -10.0, 10.0), rtol=1e-4)
+    assert out[10.0].max() == 10.0
+    np.testing.assert_allclose(out[np.inf], raw, rtol=1e-4)  # no clip
+    hp = make_train(small(normalize_rewards=True, reward_clip=3.0)).init(jax.random.PRNGKey(0)).hparams
+    assert float(hp.reward_clip) == 3.0 and float(type(hp).from_config(small()).reward_clip) == 10.0

@@ -42,6 +42,7 @@ class Hyperparams:
     gamma: jax.Array
     gae_lambda: jax.Array
     reward_scale: jax.Array
+    reward_clip: jax.Array  # normalised rewards are clipped to +-this (``normalize_rewards``)
     anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
 
     @classmethod

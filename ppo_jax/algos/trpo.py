@@ -1,21 +1,49 @@
-"""TRPO (Schulman et al. 2015) as sb3-contrib defines it.
+"""TRPO (Schulman et al. 2015) as sb3-contrib's ``TRPO`` computes it.
 
 The policy takes one step per rollout: the natural gradient ``F^-1 g`` of the
 surrogate ``mean(A pi/pi_old)`` by ``cg_max_steps`` conjugate-gradient steps on
-Fisher-vector products (damping ``cg_damping``), scaled so the quadratic model of
-the KL reaches ``target_kl``, then shrunk by ``line_search_shrink`` until the
-step keeps ``KL(pi_old || pi) <= target_kl`` and improves the surrogate (at most
-``line_search_steps`` tries; none accepted leaves the policy as it was). The
-value function is then fitted by Adam: ``update_epochs`` epochs of
-``num_minibatches`` minibatches of the squared error to the GAE returns.
-Everything runs inside the compiled iteration, as fixed-trip loops.
+``(F + cg_damping I) v`` products, scaled so the quadratic model of the KL
+reaches ``target_kl`` (``sqrt(2 target_kl / s^T (F + cg_damping I) s)``), then
+shrunk by ``line_search_shrink`` until the step keeps ``KL < target_kl``
+(strictly) and improves the surrogate (strictly; at most ``line_search_steps``
+tries; none accepted leaves the policy as it was). The value function is then
+fitted by Adam: ``update_epochs`` epochs of ``num_minibatches`` minibatches of
+the squared error to the GAE returns. Everything runs inside the compiled
+iteration, as fixed-trip loops.
+
+Which KL (``kl_reduction``). The KL is ``KL(pi_new || pi_old)`` (sb3-contrib's
+order; its Hessian at ``pi_old``, the Fisher matrix, is the same in either
+order), averaged over the samples, and:
+
+- ``"mean"`` (the default): also averaged over the action dimensions, the
+  Gaussian's summed KL divided by the action size ``A``. This is sb3-contrib's:
+  its Gaussian is a per-dimension ``torch.distributions.Normal``, and it takes
+  ``kl_divergence(...).mean()`` over samples and dimensions alike. The trust
+  region, the Fisher-vector product (``F_sum / A``; the damping is added to
+  that) and the line search's KL all use this average, so the bound is on
+  ``KL_sum / A`` and a step is about ``sqrt(A)`` times the ``"sum"`` step.
+- ``"sum"``: the whole diagonal Gaussian's KL, summed over the dimensions, as
+  the TRPO paper bounds it (the paper writes ``KL(pi_old || pi_new)``; the two
+  orders agree to second order in the step).
+
+Left different from sb3-contrib: its conjugate gradient starts at ``1e-4``
+times Gaussian noise, this one at zero (an exact zero gradient then gives a
+zero step); it normalises advantages by the unbiased (``N - 1``) standard
+deviation, this one by the population one (the step does not depend on the
+advantages' scale, but for conjugate gradient's absolute stopping tolerance; the
+logged surrogate, its gain and the gradient norm are ``sqrt(N / (N - 1))`` larger);
+the policy's log-std is clipped to ``[-5, 2]`` (:mod:`ppo_jax.networks`), sb3's
+is not; and ``sub_sampling_factor`` has no counterpart (sb3-contrib's default,
+1, is what runs here). sb3-contrib does not guard a non-positive or non-finite
+curvature ``s^T H s``: its step becomes NaN and every try is refused, which is
+what the zero step here ends in too.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +71,7 @@ SETTINGS: dict[str, Any] = dict(
     cg_damping=0.1,
     line_search_shrink=0.8,
     line_search_steps=10,
+    kl_reduction="mean",
 )
 
 
@@ -79,26 +108,39 @@ def conjugate_gradient(
     return x, rr
 
 
+KLReduction = Literal["mean", "sum"]
+
+
+def kl_divisor(kl_reduction: KLReduction, action_size: int) -> int:
+    """What the summed Gaussian KL is divided by: the action size for ``"mean"``
+    (sb3-contrib's average over the action dimensions too), 1 for ``"sum"``."""
+    if kl_reduction not in ("mean", "sum"):
+        raise ValueError(f"kl_reduction={kl_reduction!r} must be 'mean' or 'sum'")
+    return action_size if kl_reduction == "mean" else 1
+
+
 def fisher_vector_product(
     distribution: Callable[[Vector], tuple[jax.Array, jax.Array]],
     theta: Vector,
     damping: jax.Array,
     mean: Callable[[jax.Array], jax.Array] = lambda x: x,
+    kl_reduction: KLReduction = "mean",
 ) -> Callable[[Vector], Vector]:
-    """``v -> (F + damping I) v``, ``F`` the Fisher matrix of the diagonal Gaussian
-    policy at ``theta`` averaged over the samples: ``mean_i J_i^T M_i J_i`` with
-    ``J_i`` the Jacobian of sample ``i``'s ``(mean, log_std)`` and
-    ``M = diag(1/sigma^2, 2)`` the Gaussian's Fisher in those coordinates (the
-    Hessian of ``KL(pi_theta || pi)`` at ``pi = pi_theta``). ``mean`` averages over
-    devices."""
+    """``v -> (F + damping I) v``, ``F`` the Hessian at ``theta`` of the trust
+    region's KL, ``KL(pi || pi_theta)`` at ``pi = pi_theta`` averaged over the
+    samples and, for ``kl_reduction="mean"``, over the ``A`` action dimensions:
+    ``mean_i J_i^T M_i J_i / A`` (``/ 1`` for ``"sum"``) with ``J_i`` the Jacobian
+    of sample ``i``'s ``(mean, log_std)`` and ``M = diag(1/sigma^2, 2)`` the
+    Gaussian's Fisher matrix in those coordinates. The damping is added to that
+    ``F``, as sb3-contrib does. ``mean`` averages over devices."""
     (mu, log_std), jvp = jax.linearize(distribution, theta)
     _, vjp = jax.vjp(distribution, theta)
-    n = mu.shape[0]
+    count = mu.shape[0] * kl_divisor(kl_reduction, mu.shape[-1])  # samples (x dimensions) averaged over
     precision = jnp.exp(-2.0 * log_std)
 
     def fvp(v: Vector) -> Vector:
         d_mu, d_log_std = jvp(v)
-        (g,) = vjp((precision * d_mu / n, 2.0 * d_log_std / n))
+        (g,) = vjp((precision * d_mu / count, 2.0 * d_log_std / count))
         return mean(g) + damping * v
 
     return fvp
@@ -115,14 +157,15 @@ def line_search(
     steps: int,
 ) -> tuple[Vector, dict[str, jax.Array]]:
     """The first of ``theta + shrink^k full_step`` (``k = 0 .. steps-1``) with
-    ``kl <= bound`` and ``objective > objective0``; ``theta`` itself when none is.
+    ``kl < bound`` and ``objective > objective0`` (both strict, as sb3-contrib);
+    ``theta`` itself when none is.
 
     All tries are evaluated (one batched pass) and the first acceptable one taken.
     """
     coefs = shrink ** jnp.arange(steps, dtype=jnp.float32)
     candidates = theta + coefs[:, None] * full_step
     objs, kls = jax.vmap(lambda t: (objective(t), kl(t)))(candidates)
-    ok = (kls <= bound) & (objs > objective0) & jnp.isfinite(objs) & jnp.isfinite(kls)
+    ok = (kls < bound) & (objs > objective0) & jnp.isfinite(objs) & jnp.isfinite(kls)
     first, accepted = jnp.argmax(ok), ok.any()
     new = jnp.where(accepted, candidates[first], theta)
     return new, {
@@ -147,13 +190,15 @@ def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: Runni
         mean, log_std = distribution(theta)
         return jnp.mean(adv * jnp.exp(box.log_prob(mean, log_std, samples.raw_action) - samples.log_prob))
 
-    def kl(theta: Vector) -> jax.Array:
+    divisor = kl_divisor(ctx.cfg.kl_reduction, mean0.shape[-1])
+
+    def kl(theta: Vector) -> jax.Array:  # KL(pi_theta || pi_old), sb3-contrib's order
         mean, log_std = distribution(theta)
-        return ctx.mean(jnp.mean(losses.gaussian_kl(mean0, log_std0, mean, log_std)))
+        return ctx.mean(jnp.mean(losses.gaussian_kl(mean, log_std, mean0, log_std0)) / divisor)
 
     objective0, grad = jax.value_and_grad(local_objective)(theta0)
     objective0, grad = ctx.mean((objective0, grad))  # the whole batch's, on every device (one collective)
-    fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean)
+    fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean, ctx.cfg.kl_reduction)
     direction, residual = conjugate_gradient(fvp, grad, ctx.cfg.cg_max_steps)
     curvature = jnp.vdot(direction, fvp(direction))
     scale = jnp.sqrt(2.0 * hp.target_kl / curvature)
