@@ -67,6 +67,7 @@ from ppo_jax.runner import (
     _writable,
     deterministic_policy,
     read_metrics,
+    resolve_backend,
 )
 from ppo_jax.trainer import AXIS, Trainer, TrainState, device_mesh, make_train
 
@@ -266,7 +267,7 @@ def sweep(
         base = saved.replace(total_timesteps=cfg.total_timesteps, progress=cfg.progress)
         seeds, values = spec["seeds"], spec["values"]
     else:
-        base = cfg
+        base = resolve_backend(cfg, log)
         seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else list(seeds)
         sweep_dir = _sweep_dir(base, name) if base.output_dir is not None else None
     configs = plan(base, seeds, values)
@@ -362,10 +363,13 @@ def sweep(
 
     last_saved = [start] * k
 
+    # The live runs' iteration, counted here: a run that diverged before a resume was restored
+    # from its own older checkpoint, so its state's counter lags the others'.
+    it = start
+
     def save(state: TrainState, which: Sequence[int]) -> None:
         if checkpointers is None:
             return
-        it = int(jax.device_get(state.iteration[0]))
         for i in which:
             if not diverged[i] and last_saved[i] != it:
                 checkpointers[i].save(it, _run(state, i), {"num_devices": 1})
@@ -382,7 +386,7 @@ def sweep(
         try:
             for c in range(remaining):
                 with signals.deferred():
-                    it0 = int(jax.device_get(state.iteration[0]))
+                    it0 = it
                     state, metrics = chunk(state)
                     metrics = jax.device_get(metrics)
                     is_last = c == remaining - 1
@@ -406,7 +410,7 @@ def sweep(
                     if loggers is not None:
                         for logger in loggers:
                             logger.flush()
-                    it = int(jax.device_get(state.iteration[0]))
+                    it = it0 + base.iterations_per_chunk
                     due_count = (
                         base.checkpoint_every and it // base.checkpoint_every > max(last_saved) // base.checkpoint_every
                     )

@@ -18,6 +18,7 @@ from test_trainer import leaves_equal, small
 
 import ppo_jax
 from ppo_jax import sweep as sweep_module
+from ppo_jax.checkpoint import Checkpointer
 from ppo_jax.sweep import DIVERGED, plan, sweep
 
 
@@ -26,6 +27,7 @@ def params_close(a, b) -> None:
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_each_run_of_a_sweep_equals_its_separate_run(tmp_path):
     base = small(total_timesteps=2 * small().steps_per_chunk, output_dir=str(tmp_path), num_devices=1)
     result = sweep(base, [0, 3], {"learning_rate": [1e-3, 1e-2]}, name="grid", log=lambda _: None)
@@ -83,6 +85,28 @@ def test_a_diverging_run_is_marked_and_the_others_go_on(tmp_path):
     assert bad.env_steps < good.env_steps
 
 
+@pytest.mark.slow
+def test_a_sweep_whose_first_run_diverged_resumes_at_the_other_runs_iteration(tmp_path):
+    chunk = small().steps_per_chunk
+    per_chunk = small().iterations_per_chunk
+    base = small(total_timesteps=2 * chunk, output_dir=str(tmp_path), num_devices=1, checkpoint_every=per_chunk)
+    quiet = dict(log=lambda _: None)
+    first = sweep(base, [0], {"learning_rate": [1e30, 1e-3]}, name="r", **quiet)
+    assert first.summaries[0].diverged and not first.summaries[1].diverged
+    resumed = sweep(base.replace(total_timesteps=3 * chunk), resume=tmp_path / "r", **quiet)
+    good = resumed.runs[1]
+    np.testing.assert_array_equal(good.metrics["iteration"], np.arange(3 * per_chunk + 1))
+    np.testing.assert_array_equal(good.metrics["env_steps"], np.arange(3 * per_chunk + 1) * base.batch_size)
+    assert int(good.state.iteration) == 3 * per_chunk
+    ckpt = Checkpointer(good.run_dir / "checkpoints")
+    try:
+        assert ckpt.latest_step() == 3 * per_chunk
+        assert int(ckpt.restore(jax.device_get(good.state)).iteration) == 3 * per_chunk
+    finally:
+        ckpt.close()
+
+
+@pytest.mark.slow
 def test_resumed_sweep_equals_a_straight_one(tmp_path):
     chunk = small().steps_per_chunk
     base = small(total_timesteps=2 * chunk, output_dir=str(tmp_path), num_devices=1)
@@ -105,6 +129,7 @@ def test_runs_are_grouped_under_the_vmap_limit():
     assert sweep_module._group_size(6, 4) == 3 and sweep_module._group_size(7, 4) == 1
 
 
+@pytest.mark.slow
 def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
     args = [
         *TINY,
@@ -136,12 +161,13 @@ def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
     assert bad.returncode == 2 and "num_envs shapes the compiled program" in bad.stderr
 
 
+@pytest.mark.slow
 def test_a_wide_mjx_sweep_keeps_each_vmap_under_the_tasks_limit():
     """HalfCheetah on MJX (max_vmap 548): 8 runs of 512 envs over the host devices step their
     envs in groups small enough that runs x group stays within the limit in every vmap."""
     import envs
 
-    cfg = ppo_jax.TrainConfig(env="halfcheetah", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None)
+    cfg = ppo_jax.TrainConfig(env="halfcheetah", backend="mjx", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None)
     limit = envs.make("halfcheetah").max_vmap
     program = sweep_module._build(cfg, 8)
     env = program.trainer.env
