@@ -34,6 +34,17 @@ REPO = Path(__file__).resolve().parent.parent
 MJX_BATCH: dict[str, int] = {"halfcheetah": 128, "hopper": 128, "reacher": 128, "humanoid": 32, "humanoidstandup": 32}
 
 
+#: The one MuJoCo task of the default test tier (``pytest``): its MJX programs compile once
+#: per session and serve every MJX test there. The other tasks' MJX tests, and the tests
+#: that train or spawn processes for minutes, run in the slow tier (``pytest -m slow``).
+DEFAULT_TASK = "halfcheetah"
+
+
+def tiered(names: list[str], default: tuple[str, ...] = (DEFAULT_TASK,)) -> list[Any]:
+    """``names`` as ``pytest.mark.parametrize`` values, those not in ``default`` marked slow."""
+    return [name if name in default else pytest.param(name, marks=pytest.mark.slow) for name in names]
+
+
 @dataclasses.dataclass(frozen=True)
 class CompiledTask:
     """One MJX task and its batched, jitted functions (each compiled on first call).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -77,11 +78,18 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
         ),
     ],
 )
-def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, subprocess_env):
-    out = cli(args, subprocess_env, timeout=120)
+def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, capsys):
+    from ppo_jax import train
+
+    assert train.main(args) == 2  # in this process: an exception escaping main would fail the test
+    err = capsys.readouterr().err
+    assert re.search(pattern, err) and "Traceback" not in err, err
+
+
+def test_bad_input_from_a_shell_exits_2_with_the_message_alone(subprocess_env):
+    out = cli(["--env", "nosuchtask"], subprocess_env, timeout=120)
     assert out.returncode == 2
-    assert "Traceback" not in out.stderr
-    assert pytest.importorskip("re").search(pattern, out.stderr), out.stderr
+    assert out.stderr.startswith("error: ") and "Traceback" not in out.stderr, out.stderr
 
 
 def test_existing_run_directory_is_not_overwritten(tmp_path, subprocess_env):
@@ -92,6 +100,7 @@ def test_existing_run_directory_is_not_overwritten(tmp_path, subprocess_env):
     assert (tmp_path / "taken" / "metrics.csv").read_text() == "precious"
 
 
+@pytest.mark.slow
 def test_trpo_from_the_command_line_takes_its_preset_and_resumes(tmp_path, subprocess_env):
     args = ["--env", "pointmass", "--algo", "trpo", "--num-envs", "8", "--iterations-per-chunk", "2"]
     args += ["--num-eval-envs", "4", "--progress", "False", "--output-dir", str(tmp_path), "--run-name", "t"]
@@ -113,6 +122,7 @@ def test_trpo_from_the_command_line_takes_its_preset_and_resumes(tmp_path, subpr
     assert out.returncode == 2 and "--algo ppo differs from the resumed run's algo 'trpo'" in out.stderr
 
 
+@pytest.mark.slow
 def test_wandb_offline_logs_every_row_into_the_run_directory(tmp_path, subprocess_env):
     """``--wandb`` with ``WANDB_MODE=offline``: no network, a run file under RUN_DIR/wandb holding
     the same rows as metrics.csv (checked on the final evaluation's value and the metric names)."""

@@ -24,6 +24,7 @@ def test_sb3_settings_are_the_published_ones():
         experiment_config("hopper", "ppo", "zoo")
 
 
+@pytest.mark.slow
 def test_quick_experiment_fails_soft_skips_and_retries(tmp_path):
     args = CompareArgs(tasks=("hopper",), algos=("ppo", "a2c"), seeds=2, quick=True, output_dir=str(tmp_path))
     # A sweep left corrupt by an earlier crash: that entry fails, the other one runs.

@@ -81,6 +81,7 @@ def test_sigterm_saves_and_exits_like_ctrl_c(tmp_path, subprocess_env):
     np.testing.assert_array_equal(read_metrics(run)["iteration"], np.arange(iteration + 1))
 
 
+@pytest.mark.slow
 def test_kill_9_loses_at_most_one_interval_and_the_resumed_run_ends_bit_for_bit(tmp_path, subprocess_env):
     every = 4
     run = tmp_path / "killed"
@@ -122,6 +123,7 @@ print("done", flush=True)
 """
 
 
+@pytest.mark.slow
 def test_a_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(tmp_path, subprocess_env):
     directory = tmp_path / "ckpt"
     proc = subprocess.Popen(
@@ -161,6 +163,7 @@ def test_an_output_directory_that_cannot_be_written_is_refused_before_compiling(
     assert time.monotonic() - t0 < 60
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
 def test_the_checkpoint_records_the_device_count_and_a_resume_on_another_says_what_changes(tmp_path):
     cfg = TrainConfig(

@@ -83,6 +83,7 @@ def assert_same_state(a, b) -> None:
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_bit(tmp_path, subprocess_env):
     one = [*TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "4", "--checkpoint-minutes", "0"]
     # The reference: one process, two host devices, 8 iterations (checkpoints at 4 and 8).
@@ -127,6 +128,7 @@ def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_
             np.testing.assert_array_equal(two[k], ref[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_without_launch_flags_a_slurm_step_is_detected(tmp_path, subprocess_env):
     """What ``srun`` sets for a 2-task step on one node: jax.distributed's own detection
     finds the processes, with no launch flag given."""
@@ -152,6 +154,7 @@ def test_without_launch_flags_a_slurm_step_is_detected(tmp_path, subprocess_env)
     np.testing.assert_array_equal(read_metrics(tmp_path / "slurm")["iteration"], np.arange(3))
 
 
+@pytest.mark.slow
 def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path, subprocess_env):
     args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--total-timesteps", str(10**9)]
     procs = launch([*args, "--output-dir", str(tmp_path), "--run-name", "term"], subprocess_env)
@@ -167,6 +170,7 @@ def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path
     assert int(read_metrics(run)["iteration"][-1]) == saved, "the logs and the checkpoint disagree"
 
 
+@pytest.mark.slow
 def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_path, subprocess_env):
     # A short heartbeat: a kill that lands while orbax writes a checkpoint is noticed in its
     # barrier only when the heartbeat times out (JAX's default 100 s).
@@ -205,6 +209,7 @@ def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_
     assert int(read_metrics(run)["iteration"][-1]) == kept + 4
 
 
+@pytest.mark.slow
 def test_an_unreachable_coordinator_and_a_missing_process_end_with_a_message(tmp_path, subprocess_env):
     args = [*TINY, "--output-dir", str(tmp_path), "--distributed-timeout", "3"]
     port = free_port()

@@ -26,7 +26,9 @@ TINY = dict(
 @pytest.fixture(scope="module")
 def pointmass_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
+    # one chunk of the preset: the scoring, not the policy, is under test
     cfg = ppo_jax.preset("pointmass", output_dir=str(out), run_name="pm", progress=False, num_eval_envs=256)
+    cfg = cfg.replace(total_timesteps=cfg.steps_per_chunk)
     return ppo_jax.train(cfg)
 
 
@@ -46,6 +48,7 @@ def test_gymnasium_backend_refuses_a_task_without_counterpart(pointmass_run):
         ppo_jax.evaluate(pointmass_run.run_dir, backend="bullet")  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_gymnasium_backend_scores_a_halfcheetah_run(tmp_path, subprocess_env):
     cfg = TrainConfig(
         env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY

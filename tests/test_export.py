@@ -209,6 +209,7 @@ def test_cli_errors(case, pointmass_run, tmp_path, subprocess_env):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_halfcheetah_policy(tmp_path):
     cfg = TrainConfig(
         env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY

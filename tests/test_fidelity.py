@@ -32,7 +32,9 @@ seeds below (the measured worst is in the comment next to it); ``1e-6`` is the f
   stepped from the same state perturbed by 1e-6, changes by up to 0.3 on ``qvel`` at such
   samples. HumanoidStandup (lying on the floor with many contacts) has a few such samples,
   where all its velocity-dependent entries differ by up to ~0.1: its one-step test allows
-  ``ONE_STEP_OUTLIERS`` of them, compared with ``ONE_STEP_OUTLIER_TOL``.
+  ``ONE_STEP_OUTLIERS`` of them, compared with ``ONE_STEP_OUTLIER_TOL``. HalfCheetah's draw
+  has none with the pinned MuJoCo (constraints.txt), but a release that rounds its last bits
+  otherwise draws other states (the rollout is chaotic): it may have one or two, below 1e-3.
 - chaos: over 50 steps the HalfCheetah's flips and bounces amplify any difference (native
   against itself from a state perturbed by 1e-6 differs by up to 1.03 (1 + |R|) in the 50-step
   return R), so its per-episode 50-step return is only a sanity bound; its first 10 steps and
@@ -45,14 +47,14 @@ import gymnasium
 import jax
 import numpy as np
 import pytest
+from conftest import tiered
 
 import envs
 from envs.reference import collect_transitions, make_native, physics_state
 
 TASKS = list(envs.GYMNASIUM_IDS)
-#: The default suite's tasks: HumanoidStandup is Humanoid's model with another reward (the native
-#: backend's bit-for-bit test covers its reward every run); its MJX checks run with -m slow.
-FAST_TASKS = [pytest.param(name, marks=pytest.mark.slow) if name == "humanoidstandup" else name for name in TASKS]
+#: The default tier checks HalfCheetah (conftest.DEFAULT_TASK); every task runs with -m slow.
+TIERED_TASKS = tiered(TASKS)
 
 #: One-step samples per task, stepped in chunks of the task's batch size.
 ONE_STEP_SAMPLES = 256
@@ -73,7 +75,7 @@ HUMANOID_OBS_PARTS = {"qpos": 22, "qvel": 23, "cinert": 130, "cvel": 78, "qfrc_a
 #: Measured worst in the comments (256 samples each).
 ONE_STEP_TOL: dict[str, dict[str, float]] = {
     "halfcheetah": {
-        "obs": 3e-4,  # 1.6e-4, qvel; the solver (1e-6 perturbations move native by 1.7e-3 there)
+        "obs": 3e-4,  # 1.6e-4, qvel; the solver (1e-6 perturbations move native by 2.8e-3 there)
         "reward": 3e-5,  # 1.7e-5
         "reward_forward": 3e-5,  # 1.3e-5
         "reward_ctrl": 1e-6,  # 0: a function of the action only
@@ -127,10 +129,15 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
 }
 #: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
 #: module docstring), per compared quantity, and the tolerance that holds for them.
-ONE_STEP_OUTLIERS = {"humanoidstandup": 6}
-#: At Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203 (cfrc_ext), 0.0186 (qvel);
-#: at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
-ONE_STEP_OUTLIER_TOL = {"humanoidstandup": 0.05}
+ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6}
+#: HalfCheetah: mujoco 4.0.1's draw of states (constraints.txt) has none over its tolerances;
+#: mujoco 4.1.0 rounds its last bits otherwise, so the chaotic native rollout draws other states,
+#: one of them a contact where 1e-6 perturbations move native by 2.9e-3: obs 3.4e-4 there (MJX
+#: 3.17.0 and 4.1.0 give the same bits); over seeds 0-6 of both releases, at most one sample a
+#: quantity over, the worst 4.7e-4 (obs) and 1.4e-4 (reward).
+#: HumanoidStandup: at Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203
+#: (cfrc_ext), 0.0186 (qvel); at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
+ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05}
 
 #: Open-loop tolerances, on batch-size episodes from native reset states: the reset
 #: observation, the return of the first 10 steps and of the first 50 (both up to a
@@ -207,7 +214,7 @@ def check_close(label, ours, ref, tol, failures, outliers=0, outlier_tol=None) -
         failures.append(line)
 
 
-@pytest.mark.parametrize("name", FAST_TASKS)
+@pytest.mark.parametrize("name", TIERED_TASKS)
 def test_one_step_matches_native(name, compiled_task):
     """From native states spread over episodes, one MJX step (``frame_skip`` physics steps)
     with the same action gives the native observation, reward, termination, reward terms and
@@ -247,7 +254,7 @@ def test_one_step_matches_native(name, compiled_task):
     assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"
 
 
-@pytest.mark.parametrize("name", FAST_TASKS)
+@pytest.mark.parametrize("name", TIERED_TASKS)
 def test_open_loop_return_matches_native(name, compiled_task):
     """From batch-size native reset states and the same seeded random actions, 50 MJX steps
     give the native reset observation, termination step and return (up to the termination)."""

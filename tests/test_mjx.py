@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import DEFAULT_TASK, tiered
 
 import envs
 import ppo_jax
@@ -16,7 +17,7 @@ OBS_SIZES = {"halfcheetah": 17, "hopper": 11, "reacher": 10, "humanoid": 348, "h
 ACTION_SIZES = {"halfcheetah": 6, "hopper": 3, "reacher": 2, "humanoid": 17, "humanoidstandup": 17}
 
 
-@pytest.mark.parametrize("name", MJX_TASKS)
+@pytest.mark.parametrize("name", tiered(MJX_TASKS))
 def test_env_contract(name, compiled_task):
     """Sizes, dtypes, metrics, finiteness and reset noise, with the session's compiled
     batched reset and step (the same programs the fidelity tests use)."""
@@ -39,7 +40,7 @@ def test_env_contract(name, compiled_task):
     assert not np.allclose(s0.obs[0], s0.obs[1]), "reset noise differs between environments"
 
 
-@pytest.mark.parametrize("name", ["halfcheetah", "hopper"])
+@pytest.mark.parametrize("name", tiered(["halfcheetah", "hopper"], default=()))
 def test_reset_without_forward_steps_as_with_it(name, compiled_task):
     """Tasks that skip ``mjx.forward`` at reset: the reset state's observation and metrics,
     and the whole state after one step, equal bit for bit those from the reset with the forward pass."""
@@ -64,9 +65,13 @@ def test_reset_without_forward_steps_as_with_it(name, compiled_task):
 
 def test_a_failed_step_is_undone_truncated_and_counted(compiled_task):
     """An environment whose step leaves the physics non-finite (or beyond mjMAXVAL) gets back
-    its state before the step, a zero observation and reward, ``truncated`` and a count in
-    ``physics_resets``; the batch's other environments step as they would have."""
-    task = compiled_task("hopper")
+    its state before the step and that state's observation (so that the truncation bootstraps
+    GAE from V(last valid observation), not V(0): the observation is what the auto-reset keeps
+    as ``final_obs``), zero reward, ``truncated`` and a count in ``physics_resets``; the
+    batch's other environments step as they would have."""
+    from test_native import check_failed_step_bootstraps_from_last_obs
+
+    task = compiled_task(DEFAULT_TASK)
     env, n = task.env, task.batch_size
     s0 = task.reset(jax.random.split(jax.random.PRNGKey(5), n))
     s0 = jax.device_get(s0)
@@ -82,17 +87,21 @@ def test_a_failed_step_is_undone_truncated_and_counted(compiled_task):
     np.testing.assert_array_equal(out.metrics["physics_resets"], expected.astype(np.float32))
     assert not ref.truncated.any() and not ref.metrics["physics_resets"].any()
     assert np.isfinite(out.obs).all() and np.isfinite(out.reward).all()
-    np.testing.assert_array_equal(out.obs[1:3], 0.0)
+    np.testing.assert_array_equal(out.obs[1:3], s0.obs[1:3], "the observation before the step")
     assert not out.terminated[1:3].any()
+    for i in (1, 2):
+        check_failed_step_bootstraps_from_last_obs(s0.obs, out.obs, out.reward, out.terminated, out.truncated, i)
     np.testing.assert_array_equal(out.physics.qvel[1:3], qvel[1:3], "kept its state before the step")
     keep = ~expected
     np.testing.assert_array_equal(out.obs[keep], ref.obs[keep])
     np.testing.assert_array_equal(out.physics.qpos[keep], ref.physics.qpos[keep])
 
 
+@pytest.mark.slow
 def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
     cfg = ppo_jax.TrainConfig(
         env="halfcheetah",
+        backend="mjx",
         num_envs=8,
         unroll_length=8,
         num_minibatches=2,
@@ -119,7 +128,7 @@ def test_halfcheetah_learns_to_run():
     from test_native import THROUGHPUT
 
     cfg = ppo_jax.TrainConfig(
-        env="halfcheetah", output_dir=None, progress=False, **{**THROUGHPUT, "total_timesteps": 400_000}
+        env="halfcheetah", backend="mjx", output_dir=None, progress=False, **{**THROUGHPUT, "total_timesteps": 400_000}
     )
     result = ppo_jax.train(cfg)
     returns = result.evals["return"]

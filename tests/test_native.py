@@ -19,12 +19,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import tiered
 
 import envs
 import ppo_jax
-from envs.base import State
+from envs.base import MAXVAL, State
 from envs.native import NativeState
 from envs.reference import make_native
+from ppo_jax.gae import compute_gae
 
 TASKS = list(envs.GYMNASIUM_IDS)
 SAMPLES = 64
@@ -166,6 +168,7 @@ def test_an_unstable_simulation_is_contained():
     np.testing.assert_array_equal(out.metrics["physics_resets"], [0.0, 1.0, 1.0, 0.0])
     assert np.isfinite(out.obs).all() and np.isfinite(out.reward).all()
     np.testing.assert_array_equal(out.physics.integration[1:3], bad[1:3].view(np.uint32), "kept its last state")
+    np.testing.assert_array_equal(out.obs[1:3], jax.device_get(s.obs)[1:3], "and its last observation")
     for i in (0, 3):
         np.testing.assert_array_equal(out.obs[i], ref.obs[i])
         np.testing.assert_array_equal(out.physics.integration[i], ref.physics.integration[i])
@@ -179,6 +182,185 @@ def test_an_unstable_simulation_is_contained():
     np.testing.assert_array_equal(nxt.truncated, [False, True, True, False])
     np.testing.assert_array_equal(nxt.completed, [False, True, True, False])
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
+
+
+def gae_with_value_at_zero(obs, final_obs, reward, terminated, truncated, at_zero: float) -> np.ndarray:
+    """One step's GAE advantages ``[B]`` (``ppo_jax.gae.compute_gae``) under a linear value
+    function whose output at the zero observation is ``at_zero``: an arbitrary number, as
+    ``V(normalise(0))`` is. Advantages that do not move with ``at_zero`` never evaluated it."""
+    w = jnp.linspace(-1.0, 1.0, obs.shape[-1])
+
+    def value(o):
+        return jnp.asarray(o) @ w + jnp.where(jnp.all(jnp.asarray(o) == 0, -1), at_zero, 0.0)
+
+    adv, _ = compute_gae(
+        *(jnp.asarray(x)[None] for x in (reward, value(obs), value(final_obs), terminated, truncated)), 0.99, 0.95
+    )
+    return np.asarray(adv[0])
+
+
+def check_failed_step_bootstraps_from_last_obs(pre_obs, final_obs, reward, terminated, truncated, i: int) -> None:
+    """Environment ``i``'s physics failed on this step: its final observation is its observation
+    before the step (not zero), and its advantage is ``(gamma - 1) V(pre_obs)``, whatever the
+    value function says at the zero observation."""
+    pre_obs, final_obs = np.asarray(pre_obs), np.asarray(final_obs)
+    assert bool(truncated[i]) and not bool(terminated[i]) and float(reward[i]) == 0.0
+    np.testing.assert_array_equal(final_obs[i], pre_obs[i])
+    assert np.any(final_obs[i] != 0), "not the zero observation"
+    adv = [gae_with_value_at_zero(pre_obs, final_obs, reward, terminated, truncated, z) for z in (0.0, 1e3)]
+    np.testing.assert_array_equal(adv[0], adv[1])
+    v = float(jnp.asarray(pre_obs[i]) @ jnp.linspace(-1.0, 1.0, pre_obs.shape[-1]))
+    np.testing.assert_allclose(adv[0][i], (0.99 - 1.0) * v, rtol=1e-5)
+    # The probe does see a zero observation: the old stand-in would have moved the advantage.
+    zeroed = final_obs.copy()
+    zeroed[i] = 0.0
+    old = [gae_with_value_at_zero(pre_obs, zeroed, reward, terminated, truncated, z)[i] for z in (0.0, 1e3)]
+    assert old[0] != old[1]
+
+
+def test_a_failed_step_bootstraps_from_its_last_observation():
+    """Through the training wrappers: environments whose physics fails (reset states whose thigh
+    spins at 1e6 rad/s: MuJoCo resets them on the first substep, mjWARN_BADQACC; one at time 0,
+    one mid-episode, whose clock then jumps back) are counted, truncated, and their ``final_obs``
+    is their observation before the step, so GAE bootstraps from V(last valid observation), never V(0)."""
+    task = envs.make("hopper", backend="native")
+    n = 4
+    env = envs.wrap_for_training(task, n)
+    st = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    qpos, qvel = (np.array(x) for x in jax.vmap(task._reset_qpos_qvel)(keys))
+    qvel[1:3, 3] = 1e6  # within mjMAXVAL, so the reset keeps it (the observation clips it to 10)
+    start = jax.device_get(jax.jit(jax.vmap(task.physics.reset))(qpos, qvel, keys))
+    rows, before = start.physics.numbers()
+    rows = rows.copy()
+    rows[2, 0] = 0.5  # mid-episode (time is not observed)
+    start = start.replace(physics=NativeState(rows.view(np.uint32), before.view(np.uint32)))
+    tl = st.inner.inner
+    st = st.replace(inner=st.inner.replace(inner=tl.replace(inner=start)))
+    pre_obs = jax.device_get(st.obs)
+    np.testing.assert_array_equal(pre_obs, start.obs)
+    nxt = jax.device_get(jax.jit(env.step)(st, jnp.full((n, 3), 0.5)))
+    failed = [False, True, True, False]
+    np.testing.assert_array_equal(nxt.metrics["physics_resets"], np.float32(failed))
+    np.testing.assert_array_equal(nxt.truncated, failed)
+    np.testing.assert_array_equal(nxt.completed, failed)
+    for i in (1, 2):
+        check_failed_step_bootstraps_from_last_obs(pre_obs, nxt.final_obs, nxt.reward, nxt.terminated, nxt.truncated, i)
+    np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
+
+
+def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught():
+    """A reset state (time 0) whose velocity is within mjMAXVAL but whose first substep's ``qacc``
+    is not: MuJoCo resets it there, so its clock and numbers look right afterwards and only
+    MuJoCo's warning counter shows it. It is counted and rolled back; its neighbours in the
+    batch get exactly what they get when stepped without it; the counters do not carry over."""
+    task = envs.make("halfcheetah", backend="native")
+    phys, n, bad = task.physics, 4, 1
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    qpos, qvel = (np.array(x) for x in jax.vmap(task._reset_qpos_qvel)(keys))
+    qvel[bad, 3] = 1e6
+    reset, step = jax.jit(jax.vmap(phys.reset)), jax.jit(jax.vmap(task.step))
+    s = jax.device_get(reset(qpos, qvel, keys))
+    rows, _ = s.physics.numbers()
+    assert (rows[:, 0] == 0).all() and np.abs(rows[bad]).max() <= MAXVAL
+    action = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (n, 6), minval=-1.0, maxval=1.0))
+
+    # What MuJoCo itself does with it: a reset on the first substep (mjWARN_BADQACC), after which
+    # the clock reads frame_skip substeps and the state is finite: the old checks missed it.
+    b = mujoco.batch.Batch(phys.model, nsim=1, nthread=1)
+    b.state[:] = rows[bad]
+    b.ctrl[:] = action[bad]
+    b.step(nstep=task.frame_skip)
+    assert b.warning[0, mujoco.mjtWarning.mjWARN_BADQACC, 1] == 1
+    np.testing.assert_allclose(b.state[0, 0], task.dt)
+    assert np.isfinite(b.state).all() and np.abs(b.state).max() <= MAXVAL
+
+    out = jax.device_get(step(s, action))
+    expected = np.arange(n) == bad
+    np.testing.assert_array_equal(out.metrics["physics_resets"], expected.astype(np.float32))
+    np.testing.assert_array_equal(out.truncated, expected)
+    np.testing.assert_array_equal(out.physics.integration[bad], s.physics.integration[bad], "rolled back")
+    np.testing.assert_array_equal(out.obs[bad], s.obs[bad], "the observation of the state rolled back to")
+    assert out.reward[bad] == 0.0 and not out.terminated[bad]
+    assert np.abs(out.obs[bad]).max() == np.float32(1e6), "the pre-step observation, not zero"
+
+    others = ~expected
+    alone = jax.device_get(jax.jit(jax.vmap(task.step))(jax.tree.map(lambda x: x[others], s), action[others]))
+    for (path, a), b_ in zip(
+        jax.tree_util.tree_flatten_with_path(jax.tree.map(lambda x: x[others], out))[0],
+        jax.tree.leaves(alone),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b_, err_msg=jax.tree_util.keystr(path))
+
+    # The same pooled Batch (whose simulation `bad` counted a warning) steps a healthy batch:
+    # nothing is counted, the old warning does not count again.
+    healthy = jax.device_get(jax.jit(jax.vmap(task.reset))(keys))
+    again = jax.device_get(step(healthy, action))
+    assert len(phys._pool[n]) == 1
+    assert not again.truncated.any() and not again.metrics["physics_resets"].any()
+
+
+def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
+    """The humanoids' persistent batch (one MjData per simulation) resets N environments and then,
+    as in training, steps the same N: bit for bit what a fresh task (whose pool has never reset
+    N simulations) gives from the same states, and what Gymnasium's ``Humanoid-v5`` gives; and
+    after resetting other states it steps mid-episode ones as it did before."""
+    task = envs.make("humanoid", backend="native")
+    phys, n, steps = task.physics, 5, 3
+    assert phys.rne and "cfrc_ext" in task.fields
+    keys = jax.random.split(jax.random.PRNGKey(6), n)
+    actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(7), (steps, n, 17), minval=-0.4, maxval=0.4))
+
+    def rollout(t):
+        s = jax.jit(jax.vmap(t.reset))(keys)
+        start = jax.device_get(s)
+        step = jax.jit(jax.vmap(t.step))
+        out = []
+        for a in actions:
+            s = step(s, a)
+            out.append(jax.device_get(s))
+        return start, out
+
+    start, ours = rollout(task)
+    (pooled,) = phys._pool[n]  # the one Batch of n simulations: it did the reset and every step
+    assert pooled.persistent and pooled.nsim == n
+
+    fresh = envs.make("humanoid", backend="native")
+    assert n not in fresh.physics._pool
+    s = start
+    step = jax.jit(jax.vmap(fresh.step))
+    for t, a in enumerate(actions):
+        s = jax.device_get(step(s, a))
+        for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(ours[t])[0], jax.tree.leaves(s), strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t}: {jax.tree_util.keystr(path)}")
+    assert n in fresh.physics._pool and fresh.physics._pool[n][0] is not pooled
+
+    # As in training, where the auto-reset's refresh resets the pool's states between two steps of
+    # the running ones: the pooled batch resets N other states, then steps mid-episode ones.
+    jax.block_until_ready(jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.PRNGKey(8), n)))
+    again = jax.device_get(jax.jit(jax.vmap(task.step))(ours[1], actions[2]))
+    assert phys._pool[n] == [pooled]
+    jax.tree.map(np.testing.assert_array_equal, again, ours[2])
+
+    # Gymnasium's Humanoid-v5 from the same reset states.
+    env = make_native("humanoid")
+    u = env.unwrapped
+    rows, _ = start.physics.numbers()
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    for i in range(n):
+        env.reset(seed=i)
+        u.set_state(rows[i, phys._qpos], rows[i, phys._qvel])
+        for t, a in enumerate(actions):
+            obs, reward, terminated, _, _ = env.step(a[i])
+            row = np.empty(mujoco.mj_stateSize(u.model, spec))
+            mujoco.mj_getState(u.model, u.data, row, spec)
+            got, _ = NativeState(ours[t].physics.integration[i], ours[t].physics.before[i]).numbers()
+            np.testing.assert_array_equal(got, row, err_msg=f"env {i} step {t}: state")
+            np.testing.assert_array_equal(ours[t].obs[i], obs.astype(np.float32), err_msg=f"env {i} step {t}")
+            assert ours[t].reward[i] == np.float32(reward) and ours[t].terminated[i] == terminated
+    env.close()
+    assert not any(o.metrics["physics_resets"].any() for o in ours)
 
 
 def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
@@ -203,7 +385,7 @@ def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
         np.testing.assert_array_equal(both.obs[i], alone.obs)
 
 
-@pytest.mark.parametrize("backend", envs.BACKENDS)
+@pytest.mark.parametrize("backend", tiered(list(envs.BACKENDS), default=("native",)))
 def test_wrapper_semantics_on_both_backends(backend):
     """Time limit, final observation, auto-reset and episode statistics of a real task."""
     task = envs.make("halfcheetah", backend=backend)
@@ -232,7 +414,7 @@ def test_bad_backend_input_is_refused():
     with pytest.raises(ValueError, match="MJX does not implement PGS"):
         envs.make("humanoid", solver="pgs")
     with pytest.raises(ValueError, match="threads.*native backend"):
-        ppo_jax.TrainConfig(env="hopper", env_kwargs={"threads": 2})
+        ppo_jax.TrainConfig(env="hopper", backend="mjx", env_kwargs={"threads": 2})
     with pytest.raises(ValueError, match="no option backend"):
         ppo_jax.TrainConfig(env="hopper", env_kwargs={"backend": "native"})
     with pytest.raises(ValueError, match="num_devices=2 with backend='native'"):
@@ -287,11 +469,22 @@ def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
         np.testing.assert_array_equal(a, b)
     assert isinstance(resumed.state.env_state.inner.inner.inner.physics, NativeState)
 
-    # Scored on either backend and in Gymnasium.
-    for backend in ("native", "mjx", "gymnasium"):
-        report = ppo_jax.evaluate(tmp_path / "split", episodes=2, backend=backend)
-        assert len(report.returns) == 2 and np.isfinite(report.returns).all(), backend
-        assert (report.lengths <= 50).all() and (report.lengths >= 1).all(), backend
+    # Scored on its backend and in Gymnasium (on MJX: test_a_native_run_scores_on_mjx).
+    for backend in ("native", "gymnasium"):
+        check_scores(tmp_path / "split", backend)
+
+
+def check_scores(run_dir, backend: str) -> None:
+    report = ppo_jax.evaluate(run_dir, episodes=2, backend=backend)
+    assert len(report.returns) == 2 and np.isfinite(report.returns).all(), backend
+    assert (report.lengths <= 50).all() and (report.lengths >= 1).all(), backend
+
+
+@pytest.mark.slow
+def test_a_native_run_scores_on_mjx(tmp_path):
+    cfg = ppo_jax.TrainConfig(**NATIVE_SMALL, output_dir=str(tmp_path), run_name="r")
+    ppo_jax.train(cfg.replace(total_timesteps=cfg.steps_per_chunk))
+    check_scores(tmp_path / "r", "mjx")
 
 
 @pytest.mark.slow
@@ -330,7 +523,7 @@ NATIVE_TINY = dict(
 )
 
 
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", tiered(TASKS))
 def test_every_task_trains_and_scores_on_native(name, tmp_path):
     """A few iterations of every task on the native backend, then scoring it in Gymnasium."""
     cfg = ppo_jax.TrainConfig(env=name, output_dir=str(tmp_path), run_name="r", **NATIVE_TINY)

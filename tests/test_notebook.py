@@ -26,6 +26,7 @@ def test_the_notebook_is_stored_without_outputs(notebook):
             assert cell.outputs == [] and cell.execution_count is None, cell.source[:60]
 
 
+@pytest.mark.slow
 def test_the_notebook_runs_top_to_bottom(notebook, tmp_path):
     """Trains pointmass and a short HalfCheetah run, plots, scores in Gymnasium, renders a video
     and exports the policy; each of those shows in the outputs."""

@@ -33,6 +33,7 @@ import functools
 import jax
 import numpy as np
 import pytest
+from conftest import DEFAULT_TASK, tiered
 from scipy import stats
 
 import envs
@@ -146,8 +147,11 @@ def our_resets(compiled_task):
     return get
 
 
-@pytest.mark.parametrize("backend", envs.BACKENDS)
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize(
+    "name,backend",
+    [(name, "native") for name in TASKS]  # native resets cost milliseconds: every task in both tiers
+    + [(name, "mjx") if name == DEFAULT_TASK else pytest.param(name, "mjx", marks=pytest.mark.slow) for name in TASKS],
+)
 def test_reset_matches_gymnasium(name, backend, our_resets):
     """Per observation dimension (and the Reacher's goal radius), our reset observations and
     Gymnasium's are not told apart by a KS test at the Bonferroni-corrected level ``ALPHA``."""
@@ -162,7 +166,7 @@ def test_reset_matches_gymnasium(name, backend, our_resets):
     assert not result["rejected"], f"{name} ({backend}) reset differs from Gymnasium's: {result['rejected']}"
 
 
-@pytest.mark.parametrize("name", CONTROL_TASKS)
+@pytest.mark.parametrize("name", tiered(CONTROL_TASKS))
 def test_wrong_noise_scale_is_rejected(name, compiled_task, our_resets):
     """Negative control: against Gymnasium with ``CONTROL_NOISE_FACTOR`` times its
     ``reset_noise_scale``, the same comparison rejects, so a task whose reset noise scale

@@ -81,6 +81,7 @@ def test_device_count_must_divide_the_sizes():
         make_train(TrainConfig(**{**CFG, "num_envs": 64}, num_devices=4))
 
 
+@pytest.mark.slow
 def test_learns_pointmass_on_two_devices():
     """The preset, split over two devices, learns as on one (``test_trainer`` runs it on one)."""
     result = ppo_jax.train(ppo_jax.preset("pointmass", output_dir=None, progress=False, num_devices=2))

@@ -56,6 +56,7 @@ def test_frames_show_the_robot_moving(cheetah_run):
     assert change.max() > 2, change  # the robot moves (it falls onto its legs after the reset)
 
 
+@pytest.mark.slow
 @needs_gl
 def test_render_writes_an_mp4_of_the_scored_episodes(cheetah_run, tmp_path, monkeypatch):
     report = video.render(cheetah_run, tmp_path / "hc.mp4", episodes=2, width=160, height=120, seed=3, max_steps=10)
@@ -124,6 +125,7 @@ def test_gl_backend_choice(monkeypatch):
         video.gl_backend()
 
 
+@pytest.mark.slow
 @needs_gl
 def test_cli_writes_the_video_and_scores_as_usual(cheetah_run, tmp_path, subprocess_env):
     path = tmp_path / "cli.mp4"
