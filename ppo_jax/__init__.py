@@ -99,7 +99,7 @@ from ppo_jax.runner import TrainingDiverged, TrainResult, load  # noqa: E402
 from ppo_jax.runner import run as train  # noqa: E402
 from ppo_jax.trainer import Trainer, TrainState, make_train  # noqa: E402
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
     "PRESETS",

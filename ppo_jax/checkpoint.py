@@ -76,8 +76,10 @@ class Checkpointer:
             restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         except (ValueError, KeyError, FileNotFoundError) as err:
             raise CheckpointError(
-                f"checkpoint {self.directory / str(step)} does not match this configuration "
-                f"(made with other sizes or another task?): {err}"
+                f"checkpoint {self.directory / str(step)} does not match this configuration: it was made "
+                "with other sizes, another task or algorithm, or by a ppo_jax version whose train state "
+                "differs (0.3.0 added the reward_clip hyperparameter); continue it with the settings and "
+                f"the version that wrote it, or start a new run. ({str(err).splitlines()[0]})"
             ) from err
         out = [
             restored[f"leaf_{i:05d}"] if np.size(leaf) > 0 else jnp.zeros(np.shape(leaf), leaf.dtype)
