@@ -64,6 +64,7 @@ def latest_checkpoint(run: Path) -> int:
     return max(steps, default=-1)
 
 
+@pytest.mark.slow
 def test_sigterm_saves_and_exits_like_ctrl_c(tmp_path, subprocess_env):
     run = tmp_path / "term"
     proc = start([*ARGS, *ENDLESS, "--output-dir", str(tmp_path), "--run-name", "term"], subprocess_env)

@@ -444,6 +444,7 @@ NATIVE_SMALL = dict(
 )
 
 
+@pytest.mark.slow
 def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
     cfg = ppo_jax.TrainConfig(**NATIVE_SMALL, output_dir=str(tmp_path))
     trainer = ppo_jax.make_train(cfg)

@@ -45,6 +45,7 @@ def read_video(path) -> tuple[np.ndarray, dict]:
             return np.stack([frame for frame in reader.iter_data()]), reader.get_meta_data()
 
 
+@pytest.mark.slow
 @needs_gl
 def test_frames_show_the_robot_moving(cheetah_run):
     frames = video.render_frames(cheetah_run, width=160, height=120, max_steps=12)
@@ -75,6 +76,7 @@ def test_render_writes_an_mp4_of_the_scored_episodes(cheetah_run, tmp_path, monk
     assert meta["duration"] == 100  # ms per frame: still real time
 
 
+@pytest.mark.slow
 @needs_gl
 def test_frames_larger_than_the_models_offscreen_buffer(cheetah_run):
     frames = video.render_frames(cheetah_run, width=720, height=520, max_steps=1)  # HalfCheetah's buffer: 640x480
