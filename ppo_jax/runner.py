@@ -23,13 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs
 from ppo_jax import distributed
 from ppo_jax.checkpoint import Checkpointer, CheckpointError
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.evaluation import make_evaluator, make_policy
 from ppo_jax.networks import Networks
-from ppo_jax.trainer import Trainer, TrainState, make_train
+from ppo_jax.trainer import Trainer, TrainState, make_train, resolve_backend
 
 ProgressFn = Callable[[int, Mapping[str, float]], None]
 
@@ -448,22 +447,6 @@ class _Saves:
             return f"{why}: saved iteration {int(state.iteration)}; continue with --resume {run_dir}"
         kept = f"the last checkpoint (iteration {self.last}) is kept" if self.last >= 0 else "nothing was saved"
         return f"{why}: {kept}; continue with --resume {run_dir}"
-
-
-def resolve_backend(cfg: TrainConfig, log: Callable[[str], None] = lambda _: None) -> TrainConfig:
-    """``cfg`` with ``backend="auto"`` resolved (:func:`envs.resolve_backend`) for a MuJoCo
-    task, the choice ``log``-ged with its reason; other configs as they are (a pure-JAX task
-    such as pointmass keeps ``auto``: it runs the same on both)."""
-    if cfg.backend != "auto" or not envs.is_mujoco(cfg.env):  # a pure-JAX task runs the same on both
-        return cfg
-    backend, why = envs.resolve_backend(cfg.backend)
-    if backend == "native" and cfg.num_devices not in (None, 1):
-        raise ValueError(
-            f"--backend auto chose native ({why}), which steps every env from one device; "
-            f"drop --num-devices {cfg.num_devices}, or pass --backend mjx to split the envs over devices"
-        )
-    log(f"physics: {backend} ({why}; --backend mjx or native chooses)")
-    return cfg.replace(backend=backend)
 
 
 def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:

@@ -67,9 +67,8 @@ from ppo_jax.runner import (
     _writable,
     deterministic_policy,
     read_metrics,
-    resolve_backend,
 )
-from ppo_jax.trainer import AXIS, Trainer, TrainState, device_mesh, make_train
+from ppo_jax.trainer import AXIS, Trainer, TrainState, device_mesh, make_train, resolve_backend
 
 #: Marks a run directory whose run diverged (its text says where).
 DIVERGED = "DIVERGED"

@@ -202,6 +202,22 @@ def scale_rewards(
     return jnp.clip(reward / jnp.sqrt(stats.var[0] + 1e-8), -clip, clip), stats, discounted_return
 
 
+def resolve_backend(cfg: TrainConfig, log: Callable[[str], None] = lambda _: None) -> TrainConfig:
+    """``cfg`` with ``backend="auto"`` resolved (:func:`envs.resolve_backend`) for a MuJoCo
+    task, the choice ``log``-ged with its reason; other configs as they are (a pure-JAX task
+    such as pointmass keeps ``auto``: it runs the same on both)."""
+    if cfg.backend != "auto" or not envs.is_mujoco(cfg.env):  # a pure-JAX task runs the same on both
+        return cfg
+    backend, why = envs.resolve_backend(cfg.backend)
+    if backend == "native" and cfg.num_devices not in (None, 1):
+        raise ValueError(
+            f"--backend auto chose native ({why}), which steps every env from one device; "
+            f"drop --num-devices {cfg.num_devices}, or pass --backend mjx to split the envs over devices"
+        )
+    log(f"physics: {backend} ({why}; --backend mjx or native chooses)")
+    return cfg.replace(backend=backend)
+
+
 def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | None = None) -> Trainer:
     """Builds the pure training functions for ``cfg`` on ``task`` (default:
     ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``; ``backend="auto"`` is
@@ -215,8 +231,7 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
     environments; with several, it runs only inside the chunk's ``shard_map``.
     """
     algo = algos.get(cfg.algo)
-    if cfg.backend == "auto" and envs.is_mujoco(cfg.env):
-        cfg = cfg.replace(backend=envs.resolve_backend(cfg.backend)[0])
+    cfg = resolve_backend(cfg)
     task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs) if task is None else task
     devices = resolve_devices(cfg)
     n_dev = len(devices)
