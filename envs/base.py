@@ -24,8 +24,8 @@ from flax import struct
 
 #: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data;
 #: both physics backends treat a step that reaches them as a failed one (see
-#: :class:`envs.mujoco.MjxPhysics`), and the observation statistics leave out rows with
-#: larger entries (:func:`ppo_jax.normalize.update`). Defined here, where importing it
+#: :class:`envs.mjx.MjxPhysics`), and the observation statistics leave out rows with
+#: larger entries (:func:`ppo_jax.core.normalize.update`). Defined here, where importing it
 #: costs neither MuJoCo nor MJX.
 MAXVAL = 1e10
 

@@ -1,9 +1,9 @@
-"""Base class of the MuJoCo tasks, and their MJX backend.
+"""Base class of the MuJoCo tasks: a task defined once for both physics backends.
 
 A task is defined once, against a small physics interface, and runs on either
 of two backends (``backend=`` of every MuJoCo task, ``envs.make(name, backend=...)``):
 
-- ``"mjx"`` (:class:`MjxPhysics`, here): MuJoCo's JAX port, float32, traced into
+- ``"mjx"`` (:class:`envs.mjx.MjxPhysics`): MuJoCo's JAX port, float32, traced into
   the program like any JAX code; runs wherever JAX does, GPUs included.
 - ``"native"`` (:class:`envs.native.NativePhysics`): MuJoCo's C engine
   (``mujoco.batch``, float64) stepped from inside the program through a host
@@ -58,7 +58,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from envs import PHYSICS_OPTIONS, check_backend
-from envs.base import MAXVAL, Env, State
+from envs.base import Env, State
 
 SOLVERS: dict[str, mujoco.mjtSolver] = {
     "newton": mujoco.mjtSolver.mjSOL_NEWTON,
@@ -157,6 +157,8 @@ class MujocoEnv(Env):
         self.init_qpos: np.ndarray = mj_model.qpos0.copy()  # float64, as Gymnasium's
         self.init_qvel: np.ndarray = np.zeros(mj_model.nv)
         if backend == "mjx":
+            from envs.mjx import MjxPhysics
+
             self.physics: Any = MjxPhysics(self)
         else:
             from envs.native import NativePhysics
@@ -274,77 +276,3 @@ class MujocoEnv(Env):
             raise ValueError("reset_to is for the MJX backend; the native backend starts from envs.native states")
         key = jax.random.PRNGKey(0) if key is None else key
         return self.physics.reset(qpos, qvel, key, qacc_warmstart)
-
-
-class MjxPhysics:
-    """The MJX backend of a :class:`MujocoEnv`: ``State.physics`` is an ``mjx.Data``."""
-
-    def __init__(self, task: MujocoEnv):
-        self.task = task
-        # mjx's default device is jax.devices()[0], which is process 0's in a multi-process run.
-        self.device = jax.local_devices()[0]
-        self.model: mjx.Model = mjx.put_model(task.mj_model, device=self.device)
-        self._rne = "cfrc_ext" in task.fields
-
-    def reset(self, qpos: jax.Array, qvel: jax.Array, key: jax.Array, qacc_warmstart: jax.Array | None = None) -> State:
-        task = self.task
-        data = self._init_data(qpos, qvel)
-        if qacc_warmstart is not None:
-            data = data.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, jnp.float32))
-        zero, no = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
-        metrics = {**_float32(task._reset_metrics(data, jnp)), "physics_resets": zero}
-        return State(data, task._get_obs(data, jnp).astype(jnp.float32), zero, no, metrics, key, truncated=no)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        task = self.task
-        data0 = state.physics
-        data = data0.replace(ctrl=jnp.asarray(action, jnp.float32))
-        data = jax.lax.fori_loop(0, task.frame_skip, lambda _, d: mjx.step(self.model, d), data)
-        if self._rne:  # Gymnasium calls mj_rnePostConstraint after every step
-            data = mjx.rne_postconstraint(self.model, data)
-        reward, terminated, metrics = task._transition(data0, data, action, jnp)
-        obs = task._get_obs(data, jnp).astype(jnp.float32)
-        reward = jnp.asarray(reward, jnp.float32)
-        # A step that left the physics non-finite or beyond mjMAXVAL is undone, as on the
-        # native backend: the state before it, that state's observation (the incoming
-        # state.obs, the last valid one), zero reward, truncated. The truncation bootstraps
-        # from V(last valid observation), not from V of a stand-in such as a zero
-        # observation; a termination would instead teach the value function that a
-        # failure of the simulator is an end with zero future reward, which the policy
-        # did not cause.
-        failed = ~(
-            jnp.all(jnp.abs(data.qpos) <= MAXVAL)
-            & jnp.all(jnp.abs(data.qvel) <= MAXVAL)
-            & jnp.all(jnp.isfinite(obs))
-            & jnp.isfinite(reward)
-        )
-        keep = lambda ok, bad: jnp.where(failed, bad, ok)  # noqa: E731
-        metrics = {k: keep(v, 0.0) for k, v in _float32(metrics).items()}
-        return state.replace(
-            physics=jax.tree.map(keep, data, data0),
-            obs=keep(obs, state.obs),
-            reward=keep(reward, 0.0),
-            terminated=jnp.asarray(terminated, bool) & ~failed,
-            truncated=failed,
-            metrics={**metrics, "physics_resets": failed.astype(jnp.float32)},
-        )
-
-    def _init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-        """Fresh data at ``(qpos, qvel)``, with derived quantities (``mj_forward``) where
-        :attr:`MujocoEnv.reset_forward` asks for them.
-
-        MJX's kinematics writes normalized quaternions back into ``qpos``;
-        ``mj_forward`` does not, so the given ``qpos`` is put back afterwards
-        (Gymnasium's reset observation shows the noisy, unnormalized one).
-        """
-        qpos = jnp.asarray(qpos, jnp.float32)
-        data = mjx.make_data(self.model, device=self.device)
-        data = data.replace(qpos=qpos, qvel=jnp.asarray(qvel, jnp.float32))
-        if not self.task.reset_forward:
-            return data
-        data = mjx.forward(self.model, data)
-        return data.replace(qpos=qpos)
-
-
-def _float32(metrics: dict[str, Any]) -> dict[str, jax.Array]:
-    return {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}

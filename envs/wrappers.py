@@ -102,7 +102,7 @@ class TimeLimit(Wrapper):
 # --------------------------------------------------------------------------- batching
 
 
-def _group_size(num_envs: int, max_vmap: int) -> int:
+def largest_divisor(num_envs: int, max_vmap: int) -> int:
     """The largest divisor of ``num_envs`` that is at most ``max_vmap``."""
     return max(d for d in range(1, min(num_envs, max_vmap) + 1) if num_envs % d == 0)
 
@@ -123,7 +123,7 @@ class Batch(Wrapper):
         self.num_envs = int(num_envs)
         if max_vmap is None:
             max_vmap = getattr(env.unwrapped, "max_vmap", None)
-        self.group_size = self.num_envs if max_vmap is None else _group_size(self.num_envs, max_vmap)
+        self.group_size = self.num_envs if max_vmap is None else largest_divisor(self.num_envs, max_vmap)
 
     def _map(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``jax.vmap(fn)(*args)`` over the leading axis, in groups of ``group_size``."""

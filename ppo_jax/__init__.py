@@ -25,7 +25,7 @@ gets only the settings its own environment asks for:
 
 Nothing else in the package changes process state at import time; the
 command-line entry points also turn on JAX's persistent compilation cache
-(``$PPO_JAX_CACHE``, see :func:`ppo_jax.train.enable_compilation_cache`).
+(``$PPO_JAX_CACHE``, see :func:`ppo_jax.cli.enable_compilation_cache`).
 """
 
 import os as _os
@@ -82,7 +82,7 @@ def __getattr__(name: str):
     policy as a jax.export artefact), ``ppo_jax.plot``, ``ppo_jax.sweep`` and
     ``ppo_jax.compare``: each is the module of that
     name (for ``python -m ppo_jax.NAME``), callable as its function
-    (ppo_jax/_modules.py); imported on first use, so that ``python -m`` runs it only once.
+    (ppo_jax/cli.py); imported on first use, so that ``python -m`` runs it only once.
     ``ppo_jax.video`` (rendering, which ``evaluate --video`` uses) is imported on first use too."""
     if name in ("evaluate", "export", "plot", "video", "sweep", "compare"):
         import importlib
@@ -91,13 +91,16 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'ppo_jax' has no attribute {name!r}")
 
 
-from ppo_jax import algos, gae, losses  # noqa: E402
+from ppo_jax import algos  # noqa: E402
 from ppo_jax.algos.base import Hyperparams  # noqa: E402
-from ppo_jax.checkpoint import CheckpointError  # noqa: E402
-from ppo_jax.config import PRESETS, TrainConfig, preset  # noqa: E402
-from ppo_jax.runner import TrainingDiverged, TrainResult, load  # noqa: E402
-from ppo_jax.runner import run as train  # noqa: E402
-from ppo_jax.trainer import Trainer, TrainState, make_train  # noqa: E402
+from ppo_jax.config import TrainConfig  # noqa: E402
+from ppo_jax.core import gae, losses  # noqa: E402
+from ppo_jax.core.trainer import Trainer, TrainState, make_train  # noqa: E402
+from ppo_jax.host.checkpoint import CheckpointError  # noqa: E402
+from ppo_jax.host.loop import TrainingDiverged  # noqa: E402
+from ppo_jax.host.result import TrainResult, load  # noqa: E402
+from ppo_jax.host.run import run as train  # noqa: E402
+from ppo_jax.presets import PRESETS, preset  # noqa: E402
 
 __version__ = "0.3.0"
 

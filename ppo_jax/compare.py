@@ -19,7 +19,7 @@ epochs, gamma 0.99; A2C lr 7e-4, 5 steps per rollout; TRPO lr 1e-3, 2048 steps,
 minibatch 128; 1M env steps), a rollout of ``n`` steps becoming ``8`` envs x
 ``n / 8`` steps (A2C: 8 envs x 5 steps, one update per 40 env steps where SB3
 makes one per 5 on one env). ``--settings tuned`` uses the presets
-(``ppo_jax.config.PRESETS``: ``python -m ppo_jax.train --env E --algo A``).
+(``ppo_jax.presets.PRESETS``: ``python -m ppo_jax.train --env E --algo A``).
 
 The experiment survives its own failures: a run that diverges is reported as
 such and its seeds' siblings go on; a (task, algorithm) that fails outright
@@ -44,52 +44,20 @@ from typing import Any, Literal
 import numpy as np
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import make_callable, parse_command
+from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.presets import PUBLISHED
 
 TASKS = ("halfcheetah", "hopper", "reacher", "humanoid", "humanoidstandup")
 ALGOS = ("ppo", "a2c", "trpo")
 
-#: The settings of the published comparison (Stable-Baselines3's defaults) on a
-#: vectorised batch of 8 envs; ``ppo_jax.config`` holds A2C's and TRPO's as their presets.
-SB3_SETTINGS: dict[str, dict[str, Any]] = {
-    "ppo": dict(
-        num_envs=8,
-        unroll_length=256,
-        num_minibatches=32,
-        update_epochs=10,
-        learning_rate=3e-4,
-        gamma=0.99,
-        gae_lambda=0.95,
-        clip_eps=0.2,
-        ent_coef=0.0,
-        vf_coef=0.5,
-        max_grad_norm=0.5,
-        iterations_per_chunk=10,
-        total_timesteps=1_000_000,
-        eval_every=10,
-        num_eval_envs=16,
-    ),
-    "a2c": {},  # the preset is SB3's A2C
-    "trpo": {},  # the preset is sb3-contrib's TRPO
-}
-
-#: Published 1M-step PPO returns (Gymnasium MuJoCo, final policy), ``(figure, source)``.
-PUBLISHED: dict[str, list[tuple[float, str]]] = {
-    "halfcheetah": [(5819.0, "SB3 RL Zoo"), (5784.0, "Tianshou"), (1442.0, "CleanRL")],
-    "hopper": [(2609.0, "Tianshou"), (2410.0, "SB3 RL Zoo"), (2383.0, "CleanRL")],
-    "reacher": [(-4.1, "Tianshou")],
-    "humanoid": [(787.0, "Tianshou"), (716.0, "CleanRL")],
-    "humanoidstandup": [(109_326.0, "CleanRL, 8M steps")],
-}
-
 
 def experiment_config(task: str, algo: str, settings: str, **overrides: Any) -> ppo_jax.TrainConfig:
     """The config one (task, algorithm) of the experiment trains."""
-    from ppo_jax.config import _TASK_EXTRAS, preset
+    from ppo_jax.presets import SB3_SETTINGS, TASK_EXTRAS, preset
 
     if settings == "sb3":
         return preset(
-            task, algo, **{**SB3_SETTINGS[algo], **(_TASK_EXTRAS.get(task, {}) if algo == "ppo" else {}), **overrides}
+            task, algo, **{**SB3_SETTINGS[algo], **(TASK_EXTRAS.get(task, {}) if algo == "ppo" else {}), **overrides}
         )
     if settings == "tuned":
         return preset(task, algo, **overrides)
@@ -138,7 +106,8 @@ class Entry:
 
 def _score(run_dir: Path, episodes: int) -> float | None:
     """The run's Gymnasium score (``score.json``, written once)."""
-    from ppo_jax.sweep import DIVERGED
+    from ppo_jax.host.loop import DIVERGED
+    from ppo_jax.tools.scoring import evaluate
 
     if (run_dir / DIVERGED).exists():
         return None
@@ -147,7 +116,7 @@ def _score(run_dir: Path, episodes: int) -> float | None:
         saved = json.loads(path.read_text())
         if len(saved.get("returns", [])) == episodes:
             return float(saved["mean_return"])
-    report = ppo_jax.evaluate(run_dir, episodes=episodes)
+    report = evaluate(run_dir, episodes=episodes)
     path.write_text(json.dumps(report.to_dict(), indent=2))
     return report.mean_return
 
@@ -157,7 +126,7 @@ def _finished(sweep_dir: Path) -> bool:
 
 
 def _entry_of(task: str, algo: str, sweep_dir: Path, episodes: int) -> Entry:
-    from ppo_jax import plot
+    from ppo_jax.tools import plot
 
     summary = json.loads((sweep_dir / "summary.json").read_text())
     scores, seeds, steps, wall = [], [], 0, math.nan
@@ -220,7 +189,8 @@ class _Progress:
 
 def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry]:
     """Runs (or continues) the experiment; returns its entries and writes its files."""
-    from ppo_jax.sweep import SWEEP_FILE, sweep
+    from ppo_jax.host.sweep import SWEEP_FILE
+    from ppo_jax.sweep import sweep
 
     unknown = [t for t in args.tasks if t not in TASKS]
     if unknown:
@@ -298,7 +268,7 @@ def _mean_std(xs: Sequence[float]) -> str:
 
 def write_results(out: Path, entries: Sequence[Entry], args: CompareArgs) -> None:
     """``results.md``, ``results.json`` and one learning-curve PNG per task."""
-    from ppo_jax import plot
+    from ppo_jax.tools import plot
 
     lines = [
         f"# PPO, A2C and TRPO: settings `{args.settings}`, {args.seeds} seeds, {args.backend} physics",
@@ -352,7 +322,7 @@ def _argv(args: CompareArgs) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from ppo_jax.train import enable_compilation_cache
+    from ppo_jax.cli import enable_compilation_cache
 
     args = parse_command(CompareArgs, argv)
     enable_compilation_cache()

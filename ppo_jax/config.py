@@ -1,6 +1,6 @@
 """Training configuration: one frozen dataclass, validated on construction.
 
-Fields fall in two groups (see DESIGN.md, invariant 1):
+Fields fall in two groups:
 
 - **static** fields fix the shapes of the compiled program (number of envs,
   unroll length, minibatches, epochs, network sizes, chunk length). Changing
@@ -18,13 +18,13 @@ depends on the algorithm are ``None`` in the class and take the algorithm's
 default when the config is built (each algorithm's ``SETTINGS``); a setting
 that only another algorithm reads must stay unset.
 
-Per-(algorithm, task) presets live in :data:`PRESETS`; :func:`preset` builds a
-config from one.
+Per-(algorithm, task) presets live in :mod:`ppo_jax.presets`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import json
 import math
@@ -60,7 +60,8 @@ TRACED_FIELDS = (
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """PPO on a batched task; every field is a command-line flag of ``ppo_jax.train``."""
+    """One run's settings (its algorithm, task, sizes, numbers and host side); every field
+    is a command-line flag of ``ppo_jax.train``."""
 
     # ---- algorithm
     algo: Algo = "ppo"
@@ -214,7 +215,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _resolve_algorithm_defaults(self)
-        if _VALIDATE[0]:
+        if _VALIDATING.get():
             _validate(self)
 
     # ---- derived sizes
@@ -321,18 +322,20 @@ def _resolve_algorithm_defaults(c: TrainConfig) -> None:
             object.__setattr__(c, name, default)
 
 
-_VALIDATE = [True]
+#: Whether a config validates itself when built (off inside :func:`deferred_validation`,
+#: for this thread or task only).
+_VALIDATING: contextvars.ContextVar[bool] = contextvars.ContextVar("ppo_jax_validating", default=True)
 
 
 @contextlib.contextmanager
 def deferred_validation() -> Iterator[None]:
     """Builds configs without validating them (the CLI validates once parsing is done,
     so that its errors are ours, not the parser's)."""
-    _VALIDATE[0] = False
+    token = _VALIDATING.set(False)
     try:
         yield
     finally:
-        _VALIDATE[0] = True
+        _VALIDATING.reset(token)
 
 
 def _divisor_near(n: int, target: int) -> int:
@@ -445,7 +448,7 @@ def _validate(c: TrainConfig) -> None:
 
 
 def _validate_launch(c: TrainConfig) -> None:
-    """The multi-process settings (:mod:`ppo_jax.distributed`)."""
+    """The multi-process settings (:mod:`ppo_jax.host.distributed`)."""
     if c.num_processes is not None and (not isinstance(c.num_processes, int) or c.num_processes < 1):
         raise ValueError(f"num_processes={c.num_processes!r} must be a positive integer, e.g. 2")
     if c.process_id is not None:
@@ -483,120 +486,3 @@ def check_device_split(c: TrainConfig, processes: int, per_process: int) -> None
             f"{processes} processes x {per_process} device(s) = {n} devices must divide num_envs={c.num_envs} "
             f"and the minibatch size {c.minibatch_size}; change num_envs, num_devices or num_processes"
         )
-
-
-_SMALL_BATCH: dict[str, Any] = dict(
-    num_envs=16,
-    unroll_length=128,
-    num_minibatches=32,
-    update_epochs=10,
-    learning_rate=3e-4,
-    anneal_lr=True,
-    normalize_rewards=True,
-    iterations_per_chunk=10,
-    num_eval_envs=16,
-)
-
-#: PPO's per-task settings: the published score within minutes on a 2-core CPU's native
-#: backend (see docs/RESULTS.md, "Presets against the published scores").
-_PPO_PRESETS: dict[str, dict[str, Any]] = {
-    "pointmass": dict(
-        total_timesteps=200_000,
-        num_envs=64,
-        unroll_length=32,
-        num_minibatches=4,
-        update_epochs=4,
-        learning_rate=3e-3,
-        iterations_per_chunk=10,
-        num_eval_envs=32,
-    ),
-    "reacher": dict(
-        total_timesteps=2_000_000,
-        num_envs=256,
-        unroll_length=50,
-        num_minibatches=8,
-        update_epochs=4,
-        learning_rate=1e-3,
-        iterations_per_chunk=10,
-        gamma=0.95,
-    ),
-    # RL Zoo's HalfCheetah settings (one 512-step rollout per update) as 8 envs x 64 steps:
-    # 20 epochs of 64-sample minibatches, small steps, a narrow initial policy, 256x256 ReLU.
-    "halfcheetah": dict(
-        total_timesteps=1_000_000,
-        num_envs=8,
-        unroll_length=64,
-        num_minibatches=8,
-        update_epochs=20,
-        learning_rate=2.0633e-5,
-        ent_coef=0.000401762,
-        clip_eps=0.1,
-        gae_lambda=0.92,
-        gamma=0.98,
-        max_grad_norm=0.8,
-        vf_coef=0.58096,
-        policy_hidden=(256, 256),
-        value_hidden=(256, 256),
-        activation="relu",
-        init_log_std=-2.0,
-        normalize_rewards=True,
-        iterations_per_chunk=50,
-        eval_every=5,
-        num_eval_envs=16,
-    ),
-    # SB3's PPO defaults (2048-step rollouts as 8 envs x 256, 10 epochs of 64-sample
-    # minibatches), trained 3M steps with the learning rate annealed (without, the final
-    # policy swings: seeds scored 2806, 1415, 2091 against 2008, 2810, 3583 with it).
-    "hopper": dict(
-        total_timesteps=3_000_000,
-        num_envs=8,
-        unroll_length=256,
-        num_minibatches=32,
-        update_epochs=10,
-        learning_rate=3e-4,
-        anneal_lr=True,
-        iterations_per_chunk=10,
-        num_eval_envs=16,
-    ),
-    # 2048-step rollouts as 16 envs x 128, 10 epochs of 64-sample minibatches, the learning
-    # rate annealed, rewards normalised by the discounted return's scale.
-    "humanoid": dict(_SMALL_BATCH, total_timesteps=2_000_000),
-    "humanoidstandup": dict(_SMALL_BATCH, total_timesteps=1_000_000),
-}
-
-
-# A2C and TRPO: Stable-Baselines3's settings (the algorithms' defaults, 64x64 networks)
-# on a vectorised batch: A2C's 5 steps per env on 8 envs (one update per 40 env steps,
-# SB3 one per 5), TRPO's 2048-step rollout as 8 envs x 256 steps (64 x 32 runs twice as
-# fast but scored 1848 against 2459 on Hopper and 4000 against 4300 on HalfCheetah, 3 seeds:
-# GAE over short segments leans on the value function's bootstrap), its value function
-# fitted in minibatches of 128; 1M env steps, the budget of the published tables.
-_SB3_BUDGET = dict(total_timesteps=1_000_000, eval_every=10, num_eval_envs=16)
-_A2C = dict(num_envs=8, unroll_length=5, iterations_per_chunk=250, **_SB3_BUDGET)
-_TRPO = dict(
-    num_envs=8, unroll_length=256, num_minibatches=16, update_epochs=10, iterations_per_chunk=10, **_SB3_BUDGET
-)
-_SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
-_TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
-
-#: Settings per algorithm and task: ``PRESETS[algo][env]`` (see :func:`preset`).
-PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "ppo": _PPO_PRESETS,
-    "a2c": {
-        "pointmass": dict(num_envs=16, unroll_length=5, iterations_per_chunk=250, learning_rate=3e-3, **_SMALL_TASK),
-        **{env: {**_A2C, **_TASK_EXTRAS.get(env, {})} for env in _PPO_PRESETS if env != "pointmass"},
-    },
-    "trpo": {
-        "pointmass": dict(num_envs=64, unroll_length=32, num_minibatches=16, update_epochs=10, **_SMALL_TASK),
-        **{env: {**_TRPO, **_TASK_EXTRAS.get(env, {})} for env in _PPO_PRESETS if env != "pointmass"},
-    },
-}
-
-
-def preset(env: str, algo: str = "ppo", **overrides: Any) -> TrainConfig:
-    """The preset config of ``algo`` on task ``env`` with ``overrides`` applied.
-
-    A task without a preset gets the algorithm's defaults; an unknown algorithm is
-    refused by the config's validation.
-    """
-    return TrainConfig(env=env, algo=algo, **{**PRESETS.get(algo, {}).get(env, {}), **overrides})

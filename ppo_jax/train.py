@@ -1,7 +1,7 @@
 """Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...] [--FLAG | --no-FLAG ...]``.
 
 Defaults come from the preset of the algorithm (``--algo``, default ppo) on the
-task (``ppo_jax.config.PRESETS``), or, with
+task (``ppo_jax.presets.PRESETS``), or, with
 ``--resume RUN_DIR``, from that run's saved ``config.json``; flags override
 them. Run with ``--help`` for every flag.
 """
@@ -14,37 +14,17 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax._modules import BOOL_HELP, bool_flags, make_callable
-
-
-def _flag_value(argv: Sequence[str], flag: str) -> str | None:
-    """The value given to ``flag`` (``--flag V`` or ``--flag=V``), last one wins."""
-    value = None
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif arg.startswith(flag + "="):
-            value = arg.split("=", 1)[1]
-    return value
-
-
-def enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, at ``$PPO_JAX_CACHE`` or ``~/.cache/ppo_jax/xla``."""
-    import jax
-
-    path = os.environ.get("PPO_JAX_CACHE", str(Path.home() / ".cache" / "ppo_jax" / "xla"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+from ppo_jax.cli import BOOL_HELP, bool_flags, enable_compilation_cache, flag_value, make_callable
 
 
 def parse(argv: Sequence[str]):
     """Builds the :class:`TrainConfig` the command line asks for (raises ``ValueError``)."""
     import tyro
 
-    from ppo_jax.config import TrainConfig, deferred_validation, preset
+    from ppo_jax.config import TrainConfig, deferred_validation
+    from ppo_jax.presets import preset
 
-    resume = _flag_value(argv, "--resume")
+    resume = flag_value(argv, "--resume")
     if resume:
         cfg_path = Path(resume) / "config.json"
         if not cfg_path.exists():
@@ -53,15 +33,13 @@ def parse(argv: Sequence[str]):
             )
         base = TrainConfig.load(cfg_path)
         for flag, saved in (("--env", base.env), ("--algo", base.algo)):
-            given = _flag_value(argv, flag)
+            given = flag_value(argv, flag)
             if given and given != saved:
                 raise ValueError(
                     f"{flag} {given} differs from the resumed run's {flag[2:]} {saved!r}; drop {flag} to continue it"
                 )
     else:
-        base = preset(
-            _flag_value(argv, "--env") or TrainConfig.env, algo=_flag_value(argv, "--algo") or TrainConfig.algo
-        )
+        base = preset(flag_value(argv, "--env") or TrainConfig.env, algo=flag_value(argv, "--algo") or TrainConfig.algo)
     with deferred_validation():
         cfg = tyro.cli(
             TrainConfig,
@@ -75,9 +53,10 @@ def parse(argv: Sequence[str]):
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    from ppo_jax import distributed
-    from ppo_jax.checkpoint import CheckpointError
-    from ppo_jax.runner import TrainingDiverged, run
+    from ppo_jax.host import distributed
+    from ppo_jax.host.checkpoint import CheckpointError
+    from ppo_jax.host.loop import TrainingDiverged
+    from ppo_jax.host.run import run
 
     try:
         cfg = parse(argv)
@@ -107,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(config, progress_fn=None, *, log=print):
-    from ppo_jax.runner import run
+    from ppo_jax.host.run import run
 
     return run(config, progress_fn, log=log)
 

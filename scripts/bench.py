@@ -45,7 +45,7 @@ physics steps each; "steady state" means after compiling and one warm-up call):
   uniform random actions in the action box, no policy. ``raw_compile_s`` is the
   lower+compile time of that program. This is the ceiling for any trainer.
 - ``rollout_steps_per_s``: the same scan with actions drawn from our policy
-  (``ppo_jax.rollout.make_rollout``: observation normalisation, policy MLP,
+  (``ppo_jax.core.rollout.make_rollout``: observation normalisation, policy MLP,
   Gaussian sample, log-probability), i.e. the trainer's data collection alone.
 - ``trainer_steps_per_s``: ``Trainer.chunk`` (``cfg.iterations_per_chunk``
   full PPO iterations: rollout, GAE, ``update_epochs`` x ``num_minibatches``
@@ -89,7 +89,7 @@ inputs, raises. ``--iterations`` (default 2) counts timed chunks; raw and rollou
 time as many env steps, Brax as many epochs.
 
 Brax 0.14.2 calls ``jax.device_put_replicated``, which jax 0.10 removed; a shim
-below recreates it (only when missing).
+in scripts/brax_adapter.py recreates it (only when missing).
 
 The two trainers differ where Brax offers no matching option (reported, not
 hidden): Brax's policy is a tanh-squashed Gaussian (ours clips unless
@@ -103,18 +103,16 @@ state, where ours draws new reset states once per rollout for the envs that used
 from __future__ import annotations
 
 import argparse
-import contextlib
-import functools
 import importlib.metadata
 import importlib.util
-import io
 import json
 import math
 import os
 import platform
-import resource
+import sys
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import ppo_jax  # first: sets XLA_FLAGS (one host device per core) and PJRT_NPROC before a JAX backend starts
@@ -122,18 +120,21 @@ import ppo_jax  # first: sets XLA_FLAGS (one host device per core) and PJRT_NPRO
 # isort: split
 
 import jax
-import jax.numpy as jnp
-import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs
 from ppo_jax.config import TrainConfig
-from ppo_jax.networks import ACTIVATIONS
-from ppo_jax.rollout import make_rollout
-from ppo_jax.trainer import AXIS, Trainer, TrainState, make_train, resolve_devices
+from ppo_jax.core.trainer import make_train, resolve_devices
 
-Row = dict[str, Any]
-Compiled = jax.stages.Compiled
+sys.path.insert(0, str(Path(__file__).parent))  # the modules beside this script, also when it is imported by path
+from bench_phases import (  # noqa: E402
+    Row,
+    measure_native_raw,
+    measure_raw,
+    measure_rollout,
+    measure_trainer,
+    peak_rss_mb,
+)
+from brax_adapter import brax_stalls, measure_brax  # noqa: E402
 
 #: The ``throughput`` layout: the training settings of every row unless ``--layout preset``,
 #: whatever the task's preset says. It is the layout the backend ratios in docs/BENCHMARKS.md
@@ -174,11 +175,6 @@ THROUGHPUT: dict[str, Any] = dict(
 LAYOUTS: dict[str, dict[str, Any] | None] = {"throughput": THROUGHPUT, "preset": None}
 
 # ---------------------------------------------------------------------------- helpers
-
-
-def peak_rss_mb() -> float:
-    """Peak resident set size of this process so far, in MiB (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def solver_name(task: envs.Env) -> str:
@@ -246,333 +242,6 @@ def as_raw_jit(row: Row) -> Row:
     return {renamed[k]: v for k, v in row.items()}
 
 
-def fresh_state(trainer: Trainer, key: jax.Array) -> TrainState:
-    """A new train state laid out on the trainer's devices (env state split along the env axis)."""
-    return trainer.place(jax.jit(trainer.init)(key))
-
-
-def over_devices(trainer: Trainer, fn: Callable[..., Any]) -> Callable[..., Any]:
-    """``fn(env_state, key, *replicated) -> (env_state, key, scalar)`` run on every device
-    of ``trainer`` on its slice of the env batch (``shard_map``), or as is on one device.
-    Each device folds its index into the key, so the devices draw different actions."""
-    if len(trainer.devices) == 1:
-        return fn
-    split, whole = PartitionSpec(AXIS), PartitionSpec()
-
-    def local(env_state: Any, key: jax.Array, *args: Any) -> tuple[Any, jax.Array, jax.Array]:
-        env_state, _, out = fn(env_state, jax.random.fold_in(key, jax.lax.axis_index(AXIS)), *args)
-        return env_state, key, jax.lax.psum(out, AXIS)
-
-    def wrapped(env_state: Any, key: jax.Array, *args: Any) -> Any:
-        in_specs = (split, whole) + (whole,) * len(args)
-        return jax.shard_map(
-            local,
-            mesh=trainer.mesh,
-            in_specs=in_specs,
-            out_specs=(split, whole, whole),
-            check_vma=False,  # MJX's solver: lax.cond branches of differing varying-axis types
-        )(env_state, key, *args)
-
-    return wrapped
-
-
-def compile_timed(trainer: Trainer, fn: Callable[..., Any], env_state: Any, *args: Any) -> tuple[Compiled, float]:
-    """``jax.jit(fn, donate_argnums=0)`` lowered and compiled for ``(env_state, *args)``, and the
-    seconds it took; ``fn`` returns ``(env_state, key, scalar)`` (see :func:`over_devices`).
-
-    With several devices the outputs' placement is given explicitly: otherwise the zero-size
-    leaves of an MJX ``Data`` (e.g. ``mocap_pos`` of shape ``[B, 0, 3]``) come back replicated
-    and the next call, compiled for split inputs, refuses them.
-    """
-    options: dict[str, Any] = {"donate_argnums": 0}
-    if len(trainer.devices) > 1:
-        mesh = trainer.mesh
-        split = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec(AXIS)), env_state)
-        whole = NamedSharding(mesh, PartitionSpec())
-        options["out_shardings"] = (split, whole, whole)
-    t0 = time.perf_counter()
-    compiled = jax.jit(over_devices(trainer, fn), **options).lower(env_state, *args).compile()
-    return compiled, time.perf_counter() - t0
-
-
-def time_scan(compiled: Compiled, env_state: Any, args: tuple[Any, ...], calls: int) -> tuple[Any, float]:
-    """One warm-up call, then ``calls`` timed calls; returns the env state and the seconds."""
-    env_state, key, out = compiled(env_state, *args)
-    jax.block_until_ready(out)
-    t0 = time.perf_counter()
-    for _ in range(calls):
-        env_state, key, out = compiled(env_state, key, *args[1:])
-    jax.block_until_ready((env_state, out))
-    return env_state, time.perf_counter() - t0
-
-
-def local_env(trainer: Trainer, task: envs.Env) -> Any:
-    """The wrapped env of one device: ``num_envs / num_devices`` environments."""
-    cfg = trainer.config
-    return envs.wrap_for_training(task, cfg.num_envs // len(trainer.devices), cfg.episode_length)
-
-
-def measure_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
-    """The wrapped batched step with uniform random actions, ``unroll_length`` steps per call."""
-    cfg, env = trainer.config, local_env(trainer, task)
-    low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
-
-    def scan(env_state: Any, key: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
-        def body(s: Any, k: jax.Array) -> tuple[Any, jax.Array]:
-            a = jax.random.uniform(k, (env.num_envs, task.action_size), minval=low, maxval=high)
-            s = env.step(s, a)
-            return s, s.reward.sum()
-
-        key, sub = jax.random.split(key)
-        env_state = env.refresh(env_state)  # as the rollout does: reset states once per unroll
-        env_state, rewards = jax.lax.scan(body, env_state, jax.random.split(sub, cfg.unroll_length))
-        return env_state, key, rewards.sum()
-
-    env_state = fresh_state(trainer, key).env_state
-    compiled, compile_s = compile_timed(trainer, scan, env_state, key)
-    _, wall = time_scan(compiled, env_state, (key,), calls)
-    return {
-        "raw_steps_per_s": calls * cfg.batch_size / wall,
-        "raw_compile_s": compile_s,
-        "peak_rss_mb_after_raw": peak_rss_mb(),
-    }
-
-
-def measure_native_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
-    """The bare host loop over the native task's own ``mujoco.batch.Batch`` (see ``raw_steps_per_s``)."""
-    cfg, physics = trainer.config, task.unwrapped.physics
-    n = cfg.num_envs
-    rows, _ = fresh_state(trainer, key).env_state.inner.inner.inner.physics.numbers()
-    rng = np.random.default_rng(cfg.seed)
-    low, high = task.action_low.astype(np.float64), task.action_high.astype(np.float64)
-    actions = rng.uniform(low, high, (cfg.unroll_length, n, task.action_size))
-    steps = calls * cfg.unroll_length
-    with physics.batch(n) as b:
-        b.state[:] = rows
-        b.ctrl[:] = actions[0]
-        b.step(nstep=task.frame_skip)  # warm-up
-        t0 = time.perf_counter()
-        for t in range(steps):
-            b.ctrl[:] = actions[t % cfg.unroll_length]
-            b.step(nstep=task.frame_skip)
-        wall = time.perf_counter() - t0
-    return {"raw_steps_per_s": steps * n / wall, "raw_compile_s": 0.0, "peak_rss_mb_after_raw": peak_rss_mb()}
-
-
-def measure_rollout(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
-    """The trainer's data collection alone: ``make_rollout`` with our policy choosing actions."""
-    cfg = trainer.config
-    rollout = make_rollout(local_env(trainer, task), trainer.networks, cfg.unroll_length, cfg.normalize_observations)
-
-    def scan(env_state: Any, key: jax.Array, policy: Any, stats: Any) -> tuple[Any, jax.Array, jax.Array]:
-        key, sub = jax.random.split(key)
-        env_state, tr, sums = rollout(policy, stats, env_state, sub)
-        # A checksum of everything the trainer uses, so that no part of the rollout is dropped.
-        checksum = sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves((tr, sums)))
-        return env_state, key, checksum
-
-    state = fresh_state(trainer, key)
-    args = (key, state.params["policy"], state.obs_stats)
-    compiled, compile_s = compile_timed(trainer, scan, state.env_state, *args)
-    _, wall = time_scan(compiled, state.env_state, args, calls)
-    return {
-        "rollout_steps_per_s": calls * cfg.batch_size / wall,
-        "rollout_compile_s": compile_s,
-        "peak_rss_mb_after_rollout": peak_rss_mb(),
-    }
-
-
-def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int, build_s: float) -> Row:
-    """Compile the chunk, one warm-up chunk, then ``chunks`` timed chunks (``build_s``:
-    the seconds ``make_train`` took to build ``trainer``)."""
-    state = fresh_state(trainer, key)
-    t0 = time.perf_counter()
-    traced = trainer.trace_chunk(state)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
-    chunk = lowered.compile()
-    compile_s = time.perf_counter() - t0
-    stages = {"trainer_trace_s": t1 - t0, "trainer_lower_s": t2 - t1, "trainer_xla_compile_s": time.perf_counter() - t2}
-    state, metrics = chunk(state)
-    jax.block_until_ready((state, metrics))
-    cpu0, t0 = time.process_time(), time.perf_counter()
-    for _ in range(chunks):
-        state, metrics = chunk(state)
-    jax.block_until_ready((state, metrics))
-    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-    return {
-        "trainer_steps_per_s": chunks * trainer.config.steps_per_chunk / wall,
-        "trainer_compile_s": build_s + compile_s,
-        "trainer_build_s": build_s,
-        **stages,
-        "cpu_over_wall": cpu / wall,
-        "peak_rss_mb_after_trainer": peak_rss_mb(),
-    }
-
-
-# ---------------------------------------------------------------------------- Brax side
-
-
-def install_device_put_shims(axis_name: str) -> None:
-    """Recreates ``jax.device_put_replicated`` / ``jax.device_put_sharded`` (removed in
-    jax 0.10, still called by brax 0.14.2) where they are missing.
-
-    Both return arrays with a leading device axis, one slice per device, laid out by a
-    ``NamedSharding`` over a one-axis mesh of ``devices``, as the originals did. The mesh
-    axis is called ``axis_name``: jax 0.10's ``pmap`` lays its inputs and outputs out over
-    a mesh whose axis is the pmap's ``axis_name``, and an input laid out over an equivalent
-    mesh under another name makes it compile its program a second time (on the second
-    Brax epoch, which would then be counted as a steady-state epoch).
-    """
-
-    def sharding(devices: Sequence[Any]) -> NamedSharding:
-        return NamedSharding(Mesh(np.array(list(devices)), (axis_name,)), PartitionSpec(axis_name))
-
-    def device_put_sharded(shards: Sequence[Any], devices: Sequence[Any]) -> Any:
-        if len(shards) != len(devices):
-            raise ValueError(f"{len(shards)} shards for {len(devices)} devices")
-        where = sharding(devices)
-        return jax.tree.map(lambda *xs: jax.device_put(jnp.stack(xs), where), *shards)
-
-    def device_put_replicated(x: Any, devices: Sequence[Any]) -> Any:
-        where, n = sharding(devices), len(devices)
-        return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * n), where), x)
-
-    if not hasattr(jax, "device_put_sharded"):
-        jax.device_put_sharded = device_put_sharded
-    if not hasattr(jax, "device_put_replicated"):
-        jax.device_put_replicated = device_put_replicated
-
-
-def brax_env(task: envs.Env) -> Any:
-    """``task`` behind Brax's ``Env`` interface (unbatched; Brax adds its own wrappers).
-
-    ``pipeline_state`` holds our task's ``State``; Brax's policy acts in ``[-1, 1]``
-    (tanh), which is mapped affinely onto the task's action box.
-    """
-    from brax.envs.base import Env as BraxEnv
-    from brax.envs.base import State as BraxState
-
-    low, high = jnp.asarray(task.action_low), jnp.asarray(task.action_high)
-
-    def to_brax(inner: envs.State, info: dict[str, Any]) -> BraxState:
-        return BraxState(
-            pipeline_state=inner,
-            obs=inner.obs,
-            reward=inner.reward,
-            done=inner.terminated.astype(jnp.float32),
-            metrics=dict(inner.metrics),
-            info=info,
-        )
-
-    class TaskAsBraxEnv(BraxEnv):
-        def reset(self, rng: jax.Array) -> BraxState:
-            return to_brax(task.reset(rng), {})
-
-        def step(self, state: BraxState, action: jax.Array) -> BraxState:
-            action = low + (action + 1.0) * 0.5 * (high - low)
-            # Brax's wrappers keep their bookkeeping (steps, truncation, ...) in info: pass it on.
-            return to_brax(task.step(state.pipeline_state, action), state.info)
-
-        @property
-        def observation_size(self) -> int:
-            return task.observation_size
-
-        @property
-        def action_size(self) -> int:
-            return task.action_size
-
-        @property
-        def backend(self) -> str:
-            return "mjx" if hasattr(task, "mjx_model") else "jax"
-
-    return TaskAsBraxEnv()
-
-
-def brax_stalls(task: envs.Env, per_device: int) -> str | None:
-    """Why Brax's PPO would stall at ``per_device`` envs per device, or ``None``.
-
-    Brax vmaps all of a device's environments in one call. From about the task's
-    ``max_vmap`` (``envs.mujoco.MujocoEnv.max_vmap``) environments per call, MJX's
-    batched LAPACK Cholesky waits forever on XLA:CPU's busy thread pool (see
-    docs/BENCHMARKS.md); ours steps such batches in groups, Brax cannot.
-    """
-    limit = getattr(task.unwrapped, "max_vmap", None)
-    if limit is None or per_device <= limit:
-        return None
-    return f"{per_device} envs per device in one vmap, above the task's max_vmap {limit}, stall XLA:CPU"
-
-
-def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) -> Row:
-    """Brax's PPO with ``cfg``'s hyperparameters; ``epochs`` timed epochs after a first (compiling) one."""
-    with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
-        from brax.training.agents.ppo import networks as brax_networks
-        from brax.training.agents.ppo import train as brax_ppo
-
-    install_device_put_shims(getattr(brax_ppo, "_PMAP_AXIS_NAME", "i"))  # the axis name of Brax's pmaps
-
-    steps_per_training_step = cfg.num_envs * cfg.unroll_length
-    steps_per_epoch = cfg.iterations_per_chunk * steps_per_training_step  # = cfg.steps_per_chunk
-    # (1 + epochs) epochs in all; Brax runs num_evals - 1 epochs when evaluations are off.
-    num_timesteps = (1 + epochs) * steps_per_epoch
-    marks: list[tuple[int, float, float]] = []  # (env steps, Brax's cumulative training walltime, CPU time)
-
-    def progress(step: int, metrics: dict[str, Any]) -> None:
-        marks.append((int(step), float(metrics["training/walltime"]), time.process_time()))
-
-    network_factory = functools.partial(
-        brax_networks.make_ppo_networks,
-        policy_hidden_layer_sizes=cfg.policy_hidden,
-        value_hidden_layer_sizes=cfg.value_hidden,
-        activation=ACTIVATIONS[cfg.activation],
-        state_dependent_std=cfg.state_dependent_std,
-    )
-    t0 = time.perf_counter()
-    brax_ppo.train(
-        environment=brax_env(task),
-        num_timesteps=num_timesteps,
-        max_devices_per_host=n_devices,
-        wrap_env=True,
-        num_envs=cfg.num_envs,
-        episode_length=cfg.episode_length or task.episode_length,
-        learning_rate=cfg.learning_rate,
-        entropy_cost=cfg.ent_coef,
-        discounting=cfg.gamma,
-        unroll_length=cfg.unroll_length,
-        batch_size=cfg.num_envs // cfg.num_minibatches,
-        num_minibatches=cfg.num_minibatches,
-        num_updates_per_batch=cfg.update_epochs,
-        normalize_observations=cfg.normalize_observations,
-        reward_scaling=cfg.reward_scale,
-        clipping_epsilon=cfg.clip_eps,
-        gae_lambda=cfg.gae_lambda,
-        max_grad_norm=cfg.max_grad_norm,
-        normalize_advantage=cfg.normalize_advantages,
-        vf_loss_coefficient=cfg.vf_coef,
-        network_factory=network_factory,
-        seed=cfg.seed,
-        num_evals=epochs + 2,
-        run_evals=False,
-        num_eval_envs=1,  # Brax still builds (and compiles a reset for) its evaluator
-        progress_fn=progress,
-    )
-    total_s = time.perf_counter() - t0
-    if len(marks) != epochs + 1 or marks[-1][0] != num_timesteps:
-        raise RuntimeError(f"Brax reported {marks} (step, walltime, cpu); expected {epochs + 1} epochs")
-    first_s = marks[0][1]
-    steady_s = marks[-1][1] - first_s
-    steady_steps = marks[-1][0] - marks[0][0]
-    return {
-        "brax_steps_per_s": steady_steps / steady_s,
-        # The first epoch compiles the pmapped epoch and then runs it: subtract one steady epoch.
-        "brax_compile_s": first_s - steady_s / epochs,
-        "brax_cpu_over_wall": (marks[-1][2] - marks[0][2]) / steady_s,
-        "brax_total_s": total_s,
-        "peak_rss_mb_after_brax": peak_rss_mb(),
-    }
-
-
 # ---------------------------------------------------------------------------- driver
 
 #: The rows measured so far in this process (a native row is compared with the mjx row of its env count).
@@ -627,7 +296,9 @@ def measure(
         phases.insert(1, ("raw_jit", lambda: as_raw_jit(measure_raw(trainer, task, key, calls))))
     stall = brax_stalls(task, num_envs // n_dev) if brax else None
     if brax and not stall:
-        phases.append(("brax", lambda: measure_brax(cfg, task, n_dev, iterations)))
+        phases.append(
+            ("brax", lambda: {**measure_brax(cfg, task, n_dev, iterations), "peak_rss_mb_after_brax": peak_rss_mb()})
+        )
     else:
         skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax"
         row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=skipped)

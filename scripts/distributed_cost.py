@@ -64,7 +64,7 @@ def worker(args: argparse.Namespace) -> None:
     import numpy as np
     from jax.sharding import NamedSharding, PartitionSpec
 
-    from ppo_jax.trainer import AXIS, make_train
+    from ppo_jax.core.trainer import AXIS, make_train
 
     if args.processes > 1:
         jax.distributed.initialize(

@@ -41,7 +41,7 @@ def child(env: str, num_envs: list[int], chunks: int, devices: int, threads: int
 
     import jax
 
-    from ppo_jax import trainer as trainer_module
+    from ppo_jax.core import trainer as trainer_module
 
     if devices > 1:  # the layout the trainer refuses: split the batch over the host devices
         trainer_module.resolve_devices = lambda cfg: tuple(jax.local_devices()[:devices])

@@ -25,8 +25,8 @@ import ppo_jax  # noqa: F401  (one XLA:CPU host device per core, as for the CLI)
 import jax
 import jax.numpy as jnp
 
-from ppo_jax.sweep import _build, _stack
-from ppo_jax.trainer import make_train
+from ppo_jax.core.trainer import make_train
+from ppo_jax.host.sweep import StackedRuns, stack
 
 
 def timed_chunks(chunk, state, calls: int) -> tuple[object, float]:
@@ -70,9 +70,9 @@ def main() -> None:
     )
     rows = []
     for k in args.widths:
-        program = _build(cfg, k)
+        program = StackedRuns.build(cfg, k)
         init = jax.jit(program.trainer.init)
-        stacked = _stack([init(key) for key in jax.random.split(jax.random.PRNGKey(0), k)])
+        stacked = stack([init(key) for key in jax.random.split(jax.random.PRNGKey(0), k)])
         stacked = program.place(stacked)
         t0 = time.perf_counter()
         compiled = program.chunk.lower(stacked).compile()

@@ -14,10 +14,11 @@ at or above ``--target``, or at the first score after ``--budget-min`` minutes
 of training time (each trainer trains at least once).
 
 ``--target`` defaults to the task's best published 1M-step PPO return
-(:data:`TARGETS`: HalfCheetah 5819, SB3 RL Zoo; Hopper 2609, Tianshou; Reacher
--4.1, Tianshou; Humanoid 787, Tianshou; HumanoidStandup 109,326, CleanRL at 8M
-steps). The goal: ppo_jax in at most a fifth of SB3's time wherever SB3 reaches
-the target within its budget.
+(:data:`TARGETS`, the first figure of each task in ``ppo_jax.presets.PUBLISHED``:
+HalfCheetah 5819, SB3 RL Zoo; Hopper 2609, Tianshou; Reacher -4.1, Tianshou;
+Humanoid 787, Tianshou; HumanoidStandup 109,326, CleanRL at 8M steps). The goal:
+ppo_jax in at most a fifth of SB3's time wherever SB3 reaches the target within
+its budget.
 
 Scoring is the same for all: the deterministic policy (the Gaussian's mean,
 with the trainer's observation normaliser) plays ``--episodes`` episodes of
@@ -40,9 +41,9 @@ Settings, each trainer's own recommended ones for the task:
   same 16,384 unrolls. ``num_evals`` only sets how often it is scored (every
   training step, 327,680 env steps); Brax's own evaluations are off.
 - ``sb3``: the RL Baselines3 Zoo hyperparameters for PPO on the task
-  (:data:`SB3_ZOO`; one env, ``VecNormalize``; HumanoidStandup has no zoo entry
-  and gets SB3's defaults with ``VecNormalize``) on the native Gymnasium env,
-  scored every 20,480 env steps.
+  (:data:`SB3_ZOO`; one env, ``VecNormalize``; HumanoidStandup gets SB3's
+  defaults with ``VecNormalize``, not the Zoo's 10M-step HumanoidStandup-v2
+  entry) on the native Gymnasium env, scored every 20,480 env steps.
 """
 
 from __future__ import annotations
@@ -64,11 +65,14 @@ import numpy as np
 
 START = time.perf_counter()  # the child's clock: before jax, torch or MuJoCo are imported
 
+from ppo_jax.presets import PUBLISHED  # noqa: E402  (imports jax: after START, on every child's clock)
+
 TRAINERS = ("ppo_jax", "ppo_jax_mjx", "brax", "sb3")
 SCORE_SEED = 10_000
 
-#: The best published 1M-step PPO return of each task (see the module docstring).
-TARGETS = {"halfcheetah": 5819.0, "hopper": 2609.0, "reacher": -4.1, "humanoid": 787.0, "humanoidstandup": 109_326.0}
+#: The target of each task: its best published 1M-step PPO return, the first entry of
+#: ``ppo_jax.presets.PUBLISHED`` (see the module docstring).
+TARGETS: dict[str, float] = {env: scores[0][0] for env, scores in PUBLISHED.items()}
 
 
 def env_id(env: str) -> str:
@@ -100,7 +104,7 @@ class Run:
 
     def score(self, env_steps: int, policy: Callable[[np.ndarray], np.ndarray]) -> bool:
         """Scores ``policy``; returns True when training should stop."""
-        from ppo_jax.evaluate import play_gymnasium
+        from ppo_jax.tools.scoring import play_gymnasium
 
         train_s = self.train_s()
         t0 = time.perf_counter()
@@ -160,8 +164,8 @@ def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool, bac
 
     import jax
 
-    from ppo_jax.runner import deterministic_policy
-    from ppo_jax.train import enable_compilation_cache
+    from ppo_jax.cli import enable_compilation_cache
+    from ppo_jax.host.result import deterministic_policy
 
     if cache:  # as `python -m ppo_jax.train` does
         enable_compilation_cache()
@@ -179,6 +183,9 @@ def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool, bac
             return
 
 
+#: Brax's published PPO settings for HalfCheetah: ``train_fn`` for ``halfcheetah`` in
+#: notebooks/training.ipynb of github.com/google/brax, less its ``num_envs`` (2048),
+#: ``num_evals`` (20) and ``seed`` (3), which :func:`run_brax` sets.
 BRAX_HALFCHEETAH = dict(
     num_timesteps=50_000_000,
     episode_length=1000,
@@ -206,7 +213,7 @@ def run_brax(run: Run, seed: int, num_envs: int = 1024) -> None:
     import envs
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from bench import brax_env, install_device_put_shims
+    from brax_adapter import brax_env, install_device_put_shims
 
     with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
         from brax.training.agents.ppo import train as brax_ppo
@@ -245,8 +252,10 @@ def run_brax(run: Run, seed: int, num_envs: int = 1024) -> None:
 
 _ZOO_BIG = dict(log_std_init=-2, ortho_init=False, relu=True, net_arch=[256, 256])
 
-#: RL Baselines3 Zoo's PPO hyperparameters per task (n_envs 1, ``VecNormalize``); ``policy``
-#: holds the policy keywords (``relu``: ReLU activations).
+#: RL Baselines3 Zoo's PPO hyperparameters per task (n_envs 1, ``VecNormalize``): the
+#: HalfCheetah-v4, Hopper-v4, Reacher-v2 and Humanoid-v4 entries of hyperparams/ppo.yml in
+#: github.com/DLR-RM/rl-baselines3-zoo. ``policy`` holds the policy keywords (``relu``: ReLU
+#: activations).
 SB3_ZOO: dict[str, dict[str, Any]] = {
     "halfcheetah": dict(
         n_steps=512,
@@ -300,7 +309,7 @@ SB3_ZOO: dict[str, dict[str, Any]] = {
         vf_coef=0.431892,
         policy=_ZOO_BIG,
     ),
-    "humanoidstandup": dict(policy={}),  # no zoo entry: SB3's defaults
+    "humanoidstandup": dict(policy={}),  # SB3's defaults (the Zoo's HumanoidStandup-v2 entry trains 10M steps)
 }
 
 

@@ -1,9 +1,14 @@
-"""Shared fixtures: JAX's persistent compilation cache and compiled MJX tasks."""
+"""Shared fixtures: JAX's persistent compilation cache and compiled MJX tasks; and the configs
+and helpers that several test modules share (``from conftest import ...``: test modules do
+not import each other)."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import subprocess
+import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,7 +25,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ppo_jax.train import enable_compilation_cache  # noqa: E402
+from ppo_jax import TrainConfig  # noqa: E402
+from ppo_jax.cli import enable_compilation_cache  # noqa: E402
+from ppo_jax.core.gae import compute_gae  # noqa: E402
 
 enable_compilation_cache()
 
@@ -139,3 +146,151 @@ def subprocess_env() -> dict[str, str]:
 @pytest.fixture(scope="session")
 def key() -> jax.Array:
     return jax.random.PRNGKey(0)
+
+
+# Command-line runs in subprocesses (test_cli, test_crash, test_distributed, test_sweep).
+
+#: The arguments of a tiny pointmass run of ``python -m ppo_jax.train``, whose chunks take milliseconds.
+TINY_ARGS = [
+    "--env",
+    "pointmass",
+    "--num-envs",
+    "8",
+    "--unroll-length",
+    "8",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "1",
+    "--iterations-per-chunk",
+    "2",
+    "--num-eval-envs",
+    "4",
+    "--no-progress",
+]
+
+
+def cli(args, env, timeout=300):
+    """``python -m ppo_jax.train *args`` in a subprocess with environment ``env``, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "ppo_jax.train", *args], capture_output=True, text=True, env=env, timeout=timeout
+    )
+
+
+def wait_for(condition, proc: subprocess.Popen, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended early ({proc.returncode}): {proc.stderr.read()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError("timed out waiting for the training run")
+        time.sleep(0.05)
+
+
+def logged_iterations(run: Path) -> int:
+    """Rows in metrics.csv after the header and the starting row."""
+    path = run / "metrics.csv"
+    return max(0, len(path.read_text().splitlines()) - 2) if path.exists() else 0
+
+
+# Training configs (``TrainConfig`` keywords).
+
+#: Tiny shapes, no task: those of test_mjx's smoke run, so the compiled chunk is shared through
+#: the compilation cache (test_evaluate, test_export, test_video).
+TINY_CONFIG = dict(
+    num_envs=8,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    iterations_per_chunk=2,
+    total_timesteps=1,
+    progress=False,
+)
+
+#: A small pointmass run, chunks of 3 iterations (test_trainer, test_sweep, test_export, test_sharding).
+SMALL = dict(
+    env="pointmass",
+    num_envs=16,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    iterations_per_chunk=3,
+    num_eval_envs=8,
+    progress=False,
+    output_dir=None,
+)
+
+#: SMALL for each algorithm (A2C has no minibatches or epochs).
+SMALL_BY_ALGO = {
+    "ppo": SMALL,
+    "a2c": {k: v for k, v in SMALL.items() if k not in ("num_minibatches", "update_epochs")} | {"algo": "a2c"},
+    "trpo": SMALL | {"algo": "trpo"},
+}
+
+
+def small(algo: str = "ppo", **kw) -> TrainConfig:
+    """SMALL for ``algo`` as a ``TrainConfig``, with ``kw`` on top."""
+    return TrainConfig(**{**SMALL_BY_ALGO[algo], **kw})
+
+
+def leaves_equal(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+#: Two iterations of a few envs on the native backend (test_native, test_video).
+NATIVE_TINY = dict(
+    backend="native",
+    num_envs=8,
+    unroll_length=4,
+    num_minibatches=2,
+    update_epochs=1,
+    iterations_per_chunk=2,
+    total_timesteps=64,
+    num_eval_envs=2,
+    episode_length=20,
+    progress=False,
+)
+
+#: HalfCheetah's throughput layout (the preset before the sample-efficient ones; docs/RESULTS.md),
+#: for the learning tests (test_native, test_mjx).
+THROUGHPUT = dict(
+    total_timesteps=1_200_000, num_envs=256, unroll_length=32, num_minibatches=8, update_epochs=4, eval_every=0
+)
+
+
+# Failed physics steps, on both backends (test_native, test_mjx).
+
+
+def gae_with_value_at_zero(obs, final_obs, reward, terminated, truncated, at_zero: float) -> np.ndarray:
+    """One step's GAE advantages ``[B]`` (``ppo_jax.core.gae.compute_gae``) under a linear value
+    function whose output at the zero observation is ``at_zero``: an arbitrary number, as
+    ``V(normalise(0))`` is. Advantages that do not move with ``at_zero`` never evaluated it."""
+    w = jnp.linspace(-1.0, 1.0, obs.shape[-1])
+
+    def value(o):
+        return jnp.asarray(o) @ w + jnp.where(jnp.all(jnp.asarray(o) == 0, -1), at_zero, 0.0)
+
+    adv, _ = compute_gae(
+        *(jnp.asarray(x)[None] for x in (reward, value(obs), value(final_obs), terminated, truncated)), 0.99, 0.95
+    )
+    return np.asarray(adv[0])
+
+
+def check_failed_step_bootstraps_from_last_obs(pre_obs, final_obs, reward, terminated, truncated, i: int) -> None:
+    """Environment ``i``'s physics failed on this step: its final observation is its observation
+    before the step (not zero), and its advantage is ``(gamma - 1) V(pre_obs)``, whatever the
+    value function says at the zero observation."""
+    pre_obs, final_obs = np.asarray(pre_obs), np.asarray(final_obs)
+    assert bool(truncated[i]) and not bool(terminated[i]) and float(reward[i]) == 0.0
+    np.testing.assert_array_equal(final_obs[i], pre_obs[i])
+    assert np.any(final_obs[i] != 0), "not the zero observation"
+    adv = [gae_with_value_at_zero(pre_obs, final_obs, reward, terminated, truncated, z) for z in (0.0, 1e3)]
+    np.testing.assert_array_equal(adv[0], adv[1])
+    v = float(jnp.asarray(pre_obs[i]) @ jnp.linspace(-1.0, 1.0, pre_obs.shape[-1]))
+    np.testing.assert_allclose(adv[0][i], (0.99 - 1.0) * v, rtol=1e-5)
+    # The probe does see a zero observation: the old stand-in would have moved the advantage.
+    zeroed = final_obs.copy()
+    zeroed[i] = 0.0
+    old = [gae_with_value_at_zero(pre_obs, zeroed, reward, terminated, truncated, z)[i] for z in (0.0, 1e3)]
+    assert old[0] != old[1]

@@ -17,10 +17,10 @@ from jax.sharding import Mesh, PartitionSpec
 from ppo_jax import TrainConfig, losses
 from ppo_jax.algos import a2c, ppo, trpo
 from ppo_jax.algos.base import Context, Samples
-from ppo_jax.networks import make_networks
-from ppo_jax.normalize import RunningStats
-from ppo_jax.normalize import update as update_stats
-from ppo_jax.trainer import AXIS
+from ppo_jax.core.networks import make_networks
+from ppo_jax.core.normalize import RunningStats
+from ppo_jax.core.normalize import update as update_stats
+from ppo_jax.core.trainer import AXIS
 
 RNG = np.random.default_rng(0)
 

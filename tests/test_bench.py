@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from ppo_jax.config import PRESETS
+from ppo_jax.presets import PRESETS
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
 PEERS = ("brax", "stable_baselines3", "envpool")  # the bench's optional peers

@@ -9,36 +9,15 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import TINY_ARGS, cli
 
-from ppo_jax.runner import read_metrics
-
-TINY = [
-    "--env",
-    "pointmass",
-    "--num-envs",
-    "8",
-    "--unroll-length",
-    "8",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "1",
-    "--iterations-per-chunk",
-    "2",
-    "--num-eval-envs",
-    "4",
-    "--no-progress",
-]
-
-
-def cli(args, env, timeout=300):
-    return subprocess.run(
-        [sys.executable, "-m", "ppo_jax.train", *args], capture_output=True, text=True, env=env, timeout=timeout
-    )
+from ppo_jax.host.logs import read_metrics
 
 
 def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env):
-    out = cli([*TINY, "--total-timesteps", "128", "--output-dir", str(tmp_path), "--run-name", "tiny"], subprocess_env)
+    out = cli(
+        [*TINY_ARGS, "--total-timesteps", "128", "--output-dir", str(tmp_path), "--run-name", "tiny"], subprocess_env
+    )
     assert out.returncode == 0, out.stderr
     run = tmp_path / "tiny"
     assert "first evaluation return" in out.stdout
@@ -95,7 +74,9 @@ def test_bad_input_from_a_shell_exits_2_with_the_message_alone(subprocess_env):
 def test_existing_run_directory_is_not_overwritten(tmp_path, subprocess_env):
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "metrics.csv").write_text("precious")
-    out = cli([*TINY, "--total-timesteps", "64", "--output-dir", str(tmp_path), "--run-name", "taken"], subprocess_env)
+    out = cli(
+        [*TINY_ARGS, "--total-timesteps", "64", "--output-dir", str(tmp_path), "--run-name", "taken"], subprocess_env
+    )
     assert out.returncode == 2 and "--resume" in out.stderr and "Traceback" not in out.stderr
     assert (tmp_path / "taken" / "metrics.csv").read_text() == "precious"
 
@@ -127,7 +108,7 @@ def test_wandb_offline_logs_every_row_into_the_run_directory(tmp_path, subproces
     """``--wandb`` with ``WANDB_MODE=offline``: no network, a run file under RUN_DIR/wandb holding
     the same rows as metrics.csv (checked on the final evaluation's value and the metric names)."""
     env = {**subprocess_env, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
-    args = [*TINY, "--total-timesteps", "256", "--output-dir", str(tmp_path), "--run-name", "wb", "--wandb"]
+    args = [*TINY_ARGS, "--total-timesteps", "256", "--output-dir", str(tmp_path), "--run-name", "wb", "--wandb"]
     out = cli(args, env)
     assert out.returncode == 0, out.stderr
     run = tmp_path / "wb"
@@ -174,7 +155,7 @@ def test_the_command_modules_are_reachable_from_the_package(subprocess_env):
 
 def test_boolean_flags_take_the_forms_users_type(capsys):
     from ppo_jax import train
-    from ppo_jax._modules import BOOL_HELP, parse_command
+    from ppo_jax.cli import BOOL_HELP, parse_command
     from ppo_jax.compare import CompareArgs
     from ppo_jax.plot import PlotArgs
 

@@ -114,7 +114,7 @@ def test_backend_auto_follows_the_machine(monkeypatch):
     import jax
 
     import envs
-    from ppo_jax.runner import resolve_backend
+    from ppo_jax.core.trainer import resolve_backend
 
     assert TrainConfig().backend == "auto"
     assert jax.default_backend() == "cpu"  # this machine
@@ -133,7 +133,7 @@ def test_backend_auto_follows_the_machine(monkeypatch):
 
 
 def test_backend_auto_on_a_cpu_refuses_several_devices_and_leaves_pure_jax_tasks_alone():
-    from ppo_jax.runner import resolve_backend
+    from ppo_jax.core.trainer import resolve_backend
 
     with pytest.raises(ValueError, match="--backend auto chose native.*--backend mjx"):
         resolve_backend(preset("hopper", num_devices=2))

@@ -17,16 +17,16 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from test_cli import TINY, cli
+from conftest import TINY_ARGS, cli, logged_iterations, wait_for
 
 import ppo_jax
 from ppo_jax import TrainConfig
-from ppo_jax.checkpoint import Checkpointer
-from ppo_jax.runner import read_metrics
+from ppo_jax.host.checkpoint import Checkpointer
+from ppo_jax.host.logs import read_metrics
 
-#: test_cli's tiny pointmass run, whose chunks take milliseconds: it is still training when it is
+#: The tiny pointmass run of TINY_ARGS, whose chunks take milliseconds: it is still training when it is
 #: stopped; checkpoints by iteration only.
-ARGS = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0"]
+ARGS = [*TINY_ARGS, "--eval-every", "0", "--checkpoint-minutes", "0"]
 BATCH = 64  # 8 envs x 8 steps
 ENDLESS = ["--total-timesteps", str(10**9)]
 
@@ -39,23 +39,6 @@ def start(args: list[str], env: dict[str, str]) -> subprocess.Popen:
         text=True,
         env=env,
     )
-
-
-def wait_for(condition, proc: subprocess.Popen, timeout: float = 240.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if proc.poll() is not None:
-            raise AssertionError(f"training ended early ({proc.returncode}): {proc.stderr.read()}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError("timed out waiting for the training run")
-        time.sleep(0.05)
-
-
-def logged_iterations(run: Path) -> int:
-    """Rows in metrics.csv after the header and the starting row."""
-    path = run / "metrics.csv"
-    return max(0, len(path.read_text().splitlines()) - 2) if path.exists() else 0
 
 
 def latest_checkpoint(run: Path) -> int:
@@ -80,6 +63,36 @@ def test_sigterm_saves_and_exits_like_ctrl_c(tmp_path, subprocess_env):
     assert latest_checkpoint(run) == iteration >= 20
     # Stopped between chunks: the logs end exactly where the checkpoint does.
     np.testing.assert_array_equal(read_metrics(run)["iteration"], np.arange(iteration + 1))
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_sweep_between_chunks_with_every_run_saved(tmp_path, subprocess_env):
+    """A sweep runs the loop a run does: the signal is held until the chunk ends, every run
+    is saved at that iteration with the process and device counts, and the logs end there."""
+    args = [*ARGS, *ENDLESS, "--seeds", "2", "--output-dir", str(tmp_path), "--name", "sw"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ppo_jax.sweep", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=subprocess_env,
+    )
+    runs = [tmp_path / "sw" / f"pointmass_ppo_s{seed}" for seed in (0, 1)]
+    wait_for(lambda: logged_iterations(runs[1]) >= 20, proc)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, stderr
+    saved = re.search(r"interrupted by SIGTERM: saved iteration (\d+); continue with --resume (\S+)", stdout)
+    assert saved and Path(saved.group(2)) == tmp_path / "sw", stdout
+    iteration = int(saved.group(1))
+    for run in runs:
+        assert latest_checkpoint(run) == iteration >= 20
+        np.testing.assert_array_equal(read_metrics(run)["iteration"], np.arange(iteration + 1))
+        ckpt = Checkpointer(run / "checkpoints")
+        try:
+            assert ckpt.metadata() == {"num_devices": 1, "num_processes": 1}
+        finally:
+            ckpt.close()
 
 
 @pytest.mark.slow
@@ -113,7 +126,7 @@ def test_kill_9_loses_at_most_one_interval_and_the_resumed_run_ends_bit_for_bit(
 WRITER = """
 import sys
 import numpy as np
-from ppo_jax.checkpoint import Checkpointer
+from ppo_jax.host.checkpoint import Checkpointer
 
 ck = Checkpointer(sys.argv[1])
 ck.save(1, {"x": np.arange(10.0)})

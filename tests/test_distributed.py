@@ -17,14 +17,14 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from test_cli import TINY, cli
-from test_crash import logged_iterations, wait_for
+from conftest import TINY_ARGS, cli, logged_iterations, wait_for
 
 from ppo_jax import TrainConfig
-from ppo_jax.checkpoint import Checkpointer
-from ppo_jax.runner import load, read_metrics
+from ppo_jax.host.checkpoint import Checkpointer
+from ppo_jax.host.logs import read_metrics
+from ppo_jax.host.result import load
 
-BATCH = 64  # TINY: 8 envs x 8 steps, 2 iterations per chunk
+BATCH = 64  # TINY_ARGS: 8 envs x 8 steps, 2 iterations per chunk
 
 
 def free_port() -> int:
@@ -85,7 +85,7 @@ def assert_same_state(a, b) -> None:
 
 @pytest.mark.slow
 def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_bit(tmp_path, subprocess_env):
-    one = [*TINY, "--output-dir", str(tmp_path), "--checkpoint-every", "4", "--checkpoint-minutes", "0"]
+    one = [*TINY_ARGS, "--output-dir", str(tmp_path), "--checkpoint-every", "4", "--checkpoint-minutes", "0"]
     # The reference: one process, two host devices, 8 iterations (checkpoints at 4 and 8).
     reference = subprocess.Popen(
         [sys.executable, "-m", "ppo_jax.train", *one, "--run-name", "one", "--num-devices", "2"]
@@ -132,7 +132,7 @@ def test_two_processes_train_as_one_process_with_two_devices_and_resume_bit_for_
 def test_without_launch_flags_a_slurm_step_is_detected(tmp_path, subprocess_env):
     """What ``srun`` sets for a 2-task step on one node: jax.distributed's own detection
     finds the processes, with no launch flag given."""
-    args = [*TINY, "--output-dir", str(tmp_path), "--run-name", "slurm", "--total-timesteps", str(2 * BATCH)]
+    args = [*TINY_ARGS, "--output-dir", str(tmp_path), "--run-name", "slurm", "--total-timesteps", str(2 * BATCH)]
     port = free_port()
     procs = []
     for i in range(2):
@@ -156,7 +156,7 @@ def test_without_launch_flags_a_slurm_step_is_detected(tmp_path, subprocess_env)
 
 @pytest.mark.slow
 def test_a_signal_to_one_process_stops_both_at_the_same_saved_iteration(tmp_path, subprocess_env):
-    args = [*TINY, "--eval-every", "0", "--checkpoint-minutes", "0", "--total-timesteps", str(10**9)]
+    args = [*TINY_ARGS, "--eval-every", "0", "--checkpoint-minutes", "0", "--total-timesteps", str(10**9)]
     procs = launch([*args, "--output-dir", str(tmp_path), "--run-name", "term"], subprocess_env)
     run = tmp_path / "term"
     wait_for(lambda: logged_iterations(run) >= 20, procs[0])
@@ -175,7 +175,7 @@ def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_
     # A short heartbeat: a kill that lands while orbax writes a checkpoint is noticed in its
     # barrier only when the heartbeat times out (JAX's default 100 s).
     args = [
-        *TINY,
+        *TINY_ARGS,
         "--eval-every",
         "0",
         "--checkpoint-minutes",
@@ -211,7 +211,7 @@ def test_a_killed_process_ends_the_other_with_a_message_and_the_run_resumes(tmp_
 
 @pytest.mark.slow
 def test_an_unreachable_coordinator_and_a_missing_process_end_with_a_message(tmp_path, subprocess_env):
-    args = [*TINY, "--output-dir", str(tmp_path), "--distributed-timeout", "3"]
+    args = [*TINY_ARGS, "--output-dir", str(tmp_path), "--distributed-timeout", "3"]
     port = free_port()
     for pid, says in ((1, "process 1 could not join the coordinator at"), (0, "not every process joined it")):
         t0 = time.monotonic()
@@ -244,13 +244,14 @@ def test_launch_settings_that_cannot_work_are_refused(settings, pattern):
 
 def test_the_command_line_refuses_a_process_id_out_of_range(subprocess_env):
     out = cli(
-        [*TINY, "--coordinator-address", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], subprocess_env
+        [*TINY_ARGS, "--coordinator-address", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+        subprocess_env,
     )
     assert out.returncode == 2 and "process_id=2 is out of range for num_processes=2" in out.stderr
 
 
 def test_a_sweep_refuses_launch_settings():
-    from ppo_jax.sweep import sweep
+    from ppo_jax.host.sweep import sweep
 
     cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=2, output_dir=None)
     with pytest.raises(ValueError, match="a sweep runs in one process"):

@@ -7,20 +7,10 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import TINY_CONFIG
 
 import ppo_jax
 from ppo_jax import TrainConfig
-
-# The shapes of test_mjx's smoke run, so the compiled chunk is shared through the compilation cache.
-TINY = dict(
-    num_envs=8,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=2,
-    total_timesteps=1,
-    progress=False,
-)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +41,7 @@ def test_gymnasium_backend_refuses_a_task_without_counterpart(pointmass_run):
 @pytest.mark.slow
 def test_gymnasium_backend_scores_a_halfcheetah_run(tmp_path, subprocess_env):
     cfg = TrainConfig(
-        env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY
+        env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY_CONFIG
     )
     ppo_jax.train(cfg)
     out = subprocess.run(

@@ -13,13 +13,13 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from test_evaluate import TINY  # its halfcheetah shapes: the chunk comes from the compilation cache
-from test_trainer import SMALL as TRAINER_SMALL
+from conftest import SMALL as TRAINER_SMALL
+from conftest import TINY_CONFIG  # test_evaluate's halfcheetah shapes: the chunk comes from the compilation cache
 
 import ppo_jax
 from ppo_jax import CheckpointError, TrainConfig
-from ppo_jax.runner import deterministic_policy
-from ppo_jax.trainer import make_train
+from ppo_jax.core.trainer import make_train
+from ppo_jax.host.result import deterministic_policy
 
 # test_trainer's SMALL shapes (the compiled chunk is shared through the compilation cache), 4 chunks.
 SMALL = {**TRAINER_SMALL, "total_timesteps": 16 * 8 * 3 * 4}
@@ -212,7 +212,7 @@ def test_cli_errors(case, pointmass_run, tmp_path, subprocess_env):
 @pytest.mark.slow
 def test_halfcheetah_policy(tmp_path):
     cfg = TrainConfig(
-        env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY
+        env="halfcheetah", episode_length=20, num_eval_envs=2, output_dir=str(tmp_path), run_name="hc", **TINY_CONFIG
     )
     result = ppo_jax.train(cfg)
     path = ppo_jax.export(tmp_path / "hc", tmp_path / "hc.jax")

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from ppo_jax.gae import compute_gae
+from ppo_jax.core.gae import compute_gae
 
 
 def loop_gae(rewards, values, next_values, terminated, truncated, gamma, lam):

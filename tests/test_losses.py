@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppo_jax import losses
-from ppo_jax.networks import ActionBox, gaussian_entropy, gaussian_log_prob, squash_log_det
+from ppo_jax.core import losses
+from ppo_jax.core.networks import ActionBox, gaussian_entropy, gaussian_log_prob, squash_log_det
 
 EPS = 0.2
 # Four samples, one per case of the clip: ratio above/below the range, advantage +/-.

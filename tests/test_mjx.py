@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DEFAULT_TASK, tiered
+from conftest import DEFAULT_TASK, THROUGHPUT, check_failed_step_bootstraps_from_last_obs, tiered
 
 import envs
 import ppo_jax
@@ -69,8 +69,6 @@ def test_a_failed_step_is_undone_truncated_and_counted(compiled_task):
     GAE from V(last valid observation), not V(0): the observation is what the auto-reset keeps
     as ``final_obs``), zero reward, ``truncated`` and a count in ``physics_resets``; the
     batch's other environments step as they would have."""
-    from test_native import check_failed_step_bootstraps_from_last_obs
-
     task = compiled_task(DEFAULT_TASK)
     env, n = task.env, task.batch_size
     s0 = task.reset(jax.random.split(jax.random.PRNGKey(5), n))
@@ -125,8 +123,6 @@ def test_halfcheetah_trains_a_few_iterations_with_finite_metrics():
 @pytest.mark.slow
 def test_halfcheetah_learns_to_run():
     """The throughput layout's first 400k steps on MJX (about 3 minutes): the cheetah must run forward."""
-    from test_native import THROUGHPUT
-
     cfg = ppo_jax.TrainConfig(
         env="halfcheetah", backend="mjx", output_dir=None, progress=False, **{**THROUGHPUT, "total_timesteps": 400_000}
     )

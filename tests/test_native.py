@@ -19,14 +19,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import tiered
+from conftest import NATIVE_TINY, THROUGHPUT, check_failed_step_bootstraps_from_last_obs, tiered
 
 import envs
 import ppo_jax
 from envs.base import MAXVAL, State
 from envs.native import NativeState
 from envs.reference import make_native
-from ppo_jax.gae import compute_gae
 
 TASKS = list(envs.GYMNASIUM_IDS)
 SAMPLES = 64
@@ -182,40 +181,6 @@ def test_an_unstable_simulation_is_contained():
     np.testing.assert_array_equal(nxt.truncated, [False, True, True, False])
     np.testing.assert_array_equal(nxt.completed, [False, True, True, False])
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
-
-
-def gae_with_value_at_zero(obs, final_obs, reward, terminated, truncated, at_zero: float) -> np.ndarray:
-    """One step's GAE advantages ``[B]`` (``ppo_jax.gae.compute_gae``) under a linear value
-    function whose output at the zero observation is ``at_zero``: an arbitrary number, as
-    ``V(normalise(0))`` is. Advantages that do not move with ``at_zero`` never evaluated it."""
-    w = jnp.linspace(-1.0, 1.0, obs.shape[-1])
-
-    def value(o):
-        return jnp.asarray(o) @ w + jnp.where(jnp.all(jnp.asarray(o) == 0, -1), at_zero, 0.0)
-
-    adv, _ = compute_gae(
-        *(jnp.asarray(x)[None] for x in (reward, value(obs), value(final_obs), terminated, truncated)), 0.99, 0.95
-    )
-    return np.asarray(adv[0])
-
-
-def check_failed_step_bootstraps_from_last_obs(pre_obs, final_obs, reward, terminated, truncated, i: int) -> None:
-    """Environment ``i``'s physics failed on this step: its final observation is its observation
-    before the step (not zero), and its advantage is ``(gamma - 1) V(pre_obs)``, whatever the
-    value function says at the zero observation."""
-    pre_obs, final_obs = np.asarray(pre_obs), np.asarray(final_obs)
-    assert bool(truncated[i]) and not bool(terminated[i]) and float(reward[i]) == 0.0
-    np.testing.assert_array_equal(final_obs[i], pre_obs[i])
-    assert np.any(final_obs[i] != 0), "not the zero observation"
-    adv = [gae_with_value_at_zero(pre_obs, final_obs, reward, terminated, truncated, z) for z in (0.0, 1e3)]
-    np.testing.assert_array_equal(adv[0], adv[1])
-    v = float(jnp.asarray(pre_obs[i]) @ jnp.linspace(-1.0, 1.0, pre_obs.shape[-1]))
-    np.testing.assert_allclose(adv[0][i], (0.99 - 1.0) * v, rtol=1e-5)
-    # The probe does see a zero observation: the old stand-in would have moved the advantage.
-    zeroed = final_obs.copy()
-    zeroed[i] = 0.0
-    old = [gae_with_value_at_zero(pre_obs, zeroed, reward, terminated, truncated, z)[i] for z in (0.0, 1e3)]
-    assert old[0] != old[1]
 
 
 def test_a_failed_step_bootstraps_from_its_last_observation():
@@ -422,7 +387,7 @@ def test_bad_backend_input_is_refused():
 
 
 def test_native_on_an_accelerator_is_refused(monkeypatch):
-    from ppo_jax import trainer
+    from ppo_jax.core import trainer
 
     gpu = types.SimpleNamespace(platform="gpu")
     monkeypatch.setattr(trainer.jax, "local_devices", lambda: [gpu])
@@ -501,27 +466,6 @@ def test_native_halfcheetah_learns_to_run():
     assert abs(returns[0]) < 50, returns
     assert returns[-1] > 300, returns
     assert np.all(result.metrics["env/physics_resets"][1:] == 0)
-
-
-#: HalfCheetah's throughput layout (the preset before the sample-efficient ones; docs/RESULTS.md).
-THROUGHPUT = dict(
-    total_timesteps=1_200_000, num_envs=256, unroll_length=32, num_minibatches=8, update_epochs=4, eval_every=0
-)
-
-
-#: Two iterations of a few envs on the native backend (test_video shares the shapes).
-NATIVE_TINY = dict(
-    backend="native",
-    num_envs=8,
-    unroll_length=4,
-    num_minibatches=2,
-    update_epochs=1,
-    iterations_per_chunk=2,
-    total_timesteps=64,
-    num_eval_envs=2,
-    episode_length=20,
-    progress=False,
-)
 
 
 @pytest.mark.parametrize("name", tiered(TASKS))

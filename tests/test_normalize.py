@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.sharding import Mesh, PartitionSpec
 
-from ppo_jax.normalize import MIN_COUNT, OUTLIER_FACTOR, RunningStats, normalize, update
+from ppo_jax.core.normalize import MIN_COUNT, OUTLIER_FACTOR, RunningStats, normalize, update
 
 
 def merge_every_finite_row(stats, batch):
@@ -77,7 +77,7 @@ def test_reward_scaling_matches_a_numpy_discounted_return_loop():
     each env's return restarting after its episode ends, carried across rollouts."""
     import jax.numpy as jnp
 
-    from ppo_jax.trainer import scale_rewards
+    from ppo_jax.core.trainer import scale_rewards
 
     rng = np.random.default_rng(4)
     T, B, gamma = 16, 5, 0.9

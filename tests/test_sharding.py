@@ -12,15 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import SMALL as CFG  # test_trainer's small PointMass config
 from jax.sharding import Mesh, PartitionSpec
-from test_trainer import SMALL as CFG  # the same small PointMass config
 
 import envs
 import ppo_jax
 from ppo_jax import TrainConfig, losses
-from ppo_jax.normalize import RunningStats
-from ppo_jax.normalize import update as update_stats
-from ppo_jax.trainer import AXIS, make_train
+from ppo_jax.core.normalize import RunningStats
+from ppo_jax.core.normalize import update as update_stats
+from ppo_jax.core.trainer import AXIS, make_train
 
 pytestmark = pytest.mark.skipif(jax.local_device_count() < 2, reason="needs two host devices")
 

@@ -13,13 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_cli import TINY
-from test_trainer import leaves_equal, small
+from conftest import TINY_ARGS, leaves_equal, small
 
 import ppo_jax
-from ppo_jax import sweep as sweep_module
-from ppo_jax.checkpoint import Checkpointer
-from ppo_jax.sweep import DIVERGED, plan, sweep
+from envs.wrappers import largest_divisor
+from ppo_jax.host.checkpoint import Checkpointer
+from ppo_jax.host.loop import DIVERGED
+from ppo_jax.host.sweep import StackedRuns, over_runs, plan
+from ppo_jax.sweep import sweep
 
 
 def params_close(a, b) -> None:
@@ -122,17 +123,17 @@ def test_resumed_sweep_equals_a_straight_one(tmp_path):
 def test_runs_are_grouped_under_the_vmap_limit():
     fn = lambda x, y: (jnp.sin(x) * y, x.sum())  # noqa: E731
     x, y = jnp.arange(24.0).reshape(6, 4), jnp.arange(6.0)[:, None]
-    whole = sweep_module._over_runs(fn, 6, 6)(x, y)
-    grouped = sweep_module._over_runs(fn, 6, 2)(x, y)
+    whole = over_runs(fn, 6, 6)(x, y)
+    grouped = over_runs(fn, 6, 2)(x, y)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(grouped), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert sweep_module._group_size(6, 4) == 3 and sweep_module._group_size(7, 4) == 1
+    assert largest_divisor(6, 4) == 3 and largest_divisor(7, 4) == 1
 
 
 @pytest.mark.slow
 def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
     args = [
-        *TINY,
+        *TINY_ARGS,
         "--seeds",
         "2",
         "--learning-rate",
@@ -152,7 +153,7 @@ def test_command_line_sweeps_and_refuses(tmp_path, subprocess_env):
     assert "| 0.003 | 2 |" in out.stdout
     assert len(list((tmp_path / "cli").glob("*/metrics.csv"))) == 4
     bad = subprocess.run(
-        [sys.executable, "-m", "ppo_jax.sweep", *TINY, "--num-envs", "8", "16"],
+        [sys.executable, "-m", "ppo_jax.sweep", *TINY_ARGS, "--num-envs", "8", "16"],
         capture_output=True,
         text=True,
         env=subprocess_env,
@@ -167,9 +168,11 @@ def test_a_wide_mjx_sweep_keeps_each_vmap_under_the_tasks_limit():
     envs in groups small enough that runs x group stays within the limit in every vmap."""
     import envs
 
-    cfg = ppo_jax.TrainConfig(env="halfcheetah", backend="mjx", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None)
+    cfg = ppo_jax.TrainConfig(
+        env="halfcheetah", backend="mjx", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None
+    )
     limit = envs.make("halfcheetah").max_vmap
-    program = sweep_module._build(cfg, 8)
+    program = StackedRuns.build(cfg, 8)
     env = program.trainer.env
     while not hasattr(env, "group_size"):
         env = env.env

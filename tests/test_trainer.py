@@ -9,42 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiered
+from conftest import leaves_equal, small, tiered
 
 import envs
 import ppo_jax
 from ppo_jax import TrainConfig
-from ppo_jax.normalize import update as update_stats
-from ppo_jax.trainer import make_train
-
-SMALL = dict(
-    env="pointmass",
-    num_envs=16,
-    unroll_length=8,
-    num_minibatches=2,
-    update_epochs=2,
-    iterations_per_chunk=3,
-    num_eval_envs=8,
-    progress=False,
-    output_dir=None,
-)
-
+from ppo_jax.core.normalize import update as update_stats
+from ppo_jax.core.trainer import make_train
 
 ALGOS = ("ppo", "a2c", "trpo")
-#: SMALL for each algorithm (A2C has no minibatches or epochs).
-SMALL_BY_ALGO = {
-    "ppo": SMALL,
-    "a2c": {k: v for k, v in SMALL.items() if k not in ("num_minibatches", "update_epochs")} | {"algo": "a2c"},
-    "trpo": SMALL | {"algo": "trpo"},
-}
-
-
-def small(algo: str = "ppo", **kw) -> TrainConfig:
-    return TrainConfig(**{**SMALL_BY_ALGO[algo], **kw})
-
-
-def leaves_equal(a, b) -> bool:
-    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +198,7 @@ def test_behaviour_log_probs_equal_the_recomputed_ones_before_the_first_update()
     """The log-probabilities the rollout stores are those the update recomputes from the stored
     observations and samples with the same parameters: PPO's ratio is exactly 1 before its first step."""
     from ppo_jax.algos.base import Context
-    from ppo_jax.rollout import make_rollout
+    from ppo_jax.core.rollout import make_rollout
 
     cfg = small(num_devices=1)
     trainer = make_train(cfg)
@@ -316,8 +289,8 @@ def test_normalised_rewards_are_clipped_as_vecnormalize_clips_them():
     """``normalize_rewards``: ``clip(r / sqrt(var(G) + 1e-8), -reward_clip, reward_clip)``, SB3's
     ``VecNormalize`` (clip_reward=10), checked against numpy on a return of tiny variance
     with one spike; the config's ``reward_clip`` reaches the compiled program as a traced number."""
-    from ppo_jax.normalize import RunningStats
-    from ppo_jax.trainer import scale_rewards
+    from ppo_jax.core.normalize import RunningStats
+    from ppo_jax.core.trainer import scale_rewards
 
     T, B, gamma = 32, 3, 0.99
     done = np.ones((T, B), bool)  # one-step episodes: each return is its reward
@@ -328,9 +301,7 @@ def test_normalised_rewards_are_clipped_as_vecnormalize_clips_them():
     for clip in (10.0, np.inf):
         stats, g = RunningStats.create(1), jnp.zeros(B)
         for reward in [calm] * 10 + [spiked]:  # a return of tiny variance, then the spike
-            scaled, stats, g = scale_rewards(
-                jnp.asarray(reward), jnp.asarray(done), stats, g, jnp.float32(gamma), clip
-            )
+            scaled, stats, g = scale_rewards(jnp.asarray(reward), jnp.asarray(done), stats, g, jnp.float32(gamma), clip)
         out[clip] = np.asarray(scaled)
     seen = np.concatenate([calm] * 10 + [spiked]).astype(np.float64)
     raw = spiked / np.sqrt(np.var(seen) + 1e-8)

@@ -33,8 +33,8 @@ import pytest
 from ppo_jax import TrainConfig
 from ppo_jax.algos import trpo
 from ppo_jax.algos.base import Context, Samples
-from ppo_jax.networks import make_networks
-from ppo_jax.normalize import RunningStats
+from ppo_jax.core.networks import make_networks
+from ppo_jax.core.normalize import RunningStats
 
 OBS, HIDDEN, N = 3, (5, 4), 64
 WEIGHT_SCALE, LOG_STD_RANGE = 0.2, (-0.3, 0.3)  # conditioned so that float32 CG tracks float64

@@ -10,18 +10,18 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from test_evaluate import TINY  # tiny sizes, for a config of the refused pure-JAX task
-from test_native import NATIVE_TINY
+from conftest import NATIVE_TINY, TINY_CONFIG
 
 import ppo_jax
 from ppo_jax import TrainConfig, video
+from ppo_jax.tools import gl
 
 needs_gl = pytest.mark.skipif(
     not (
         os.environ.get("MUJOCO_GL")
         or os.environ.get("DISPLAY")
-        or video._find_library("EGL")
-        or video._find_library("OSMesa")
+        or gl._find_library("EGL")
+        or gl._find_library("OSMesa")
     ),
     reason="no OpenGL library to render with (install libegl1 libgl1-mesa-dri, or libosmesa6)",
 )
@@ -68,7 +68,7 @@ def test_render_writes_an_mp4_of_the_scored_episodes(cheetah_run, tmp_path, monk
     assert report.score.lengths.tolist() == [10, 10] and "2 episode(s) of HalfCheetah-v5" in report.summary()
 
     # Whole episodes (the run's 20-step limit) score as the Gymnasium evaluation's first episodes.
-    monkeypatch.setattr(video, "GIF_MAX_FPS", 10.0)  # a GIF of a 20 fps task keeps every other frame
+    monkeypatch.setattr("ppo_jax.tools.video.GIF_MAX_FPS", 10.0)  # a GIF of a 20 fps task keeps every other frame
     report = video.render(cheetah_run, tmp_path / "hc.gif", width=80, height=60, seed=3)
     np.testing.assert_array_equal(report.score.returns, ppo_jax.evaluate(cheetah_run, episodes=1, seed=3).returns)
     frames, meta = read_video(tmp_path / "hc.gif")
@@ -98,8 +98,8 @@ def test_render_refuses_bad_output_before_loading_the_run(tmp_path):
 
 def test_gl_backend_choice(monkeypatch):
     libraries = {"EGL", "OSMesa"}  # the OpenGL libraries "installed"
-    monkeypatch.setattr(video, "_find_library", lambda name: name in libraries)
-    monkeypatch.setattr(video, "_egl_works", lambda: True)
+    monkeypatch.setattr(gl, "_find_library", lambda name: name in libraries)
+    monkeypatch.setattr(gl, "_egl_works", lambda: True)
     monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     assert video.gl_backend() == "osmesa"  # the user's choice
@@ -109,12 +109,12 @@ def test_gl_backend_choice(monkeypatch):
             video.gl_backend()
     monkeypatch.delenv("MUJOCO_GL")
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(video.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(gl.platform, "system", lambda: "Linux")
     monkeypatch.setenv("DISPLAY", ":0")
     assert video.gl_backend() == "glfw"  # mujoco's default where there is a display
     monkeypatch.delenv("DISPLAY")
     assert video.gl_backend() == "egl"
-    monkeypatch.setattr(video, "_egl_works", lambda: False)
+    monkeypatch.setattr(gl, "_egl_works", lambda: False)
     assert video.gl_backend() == "osmesa"  # EGL is installed but cannot create a context
     libraries.discard("OSMesa")
     assert video.gl_backend() == "egl"  # nothing to fall back to: EGL's own error will say what failed
@@ -151,7 +151,8 @@ def test_cli_writes_the_video_and_scores_as_usual(cheetah_run, tmp_path, subproc
 def test_cli_refuses_a_task_without_a_mujoco_model(tmp_path, subprocess_env):
     run_dir = tmp_path / "pm"
     run_dir.mkdir()
-    (run_dir / "config.json").write_text(TrainConfig(env="pointmass", **TINY).to_json())  # refused before loading
+    # a config of the pure-JAX task in tiny sizes, refused before loading
+    (run_dir / "config.json").write_text(TrainConfig(env="pointmass", **TINY_CONFIG).to_json())
     out = subprocess.run(
         [sys.executable, "-m", "ppo_jax.evaluate", str(run_dir), "--video", str(tmp_path / "pm.mp4")],
         capture_output=True,

@@ -10,18 +10,18 @@
 
 from __future__ import annotations
 
-from types import ModuleType
-
 from ppo_jax.algos import a2c, ppo, trpo
+from ppo_jax.algos.base import Algorithm
 
-ALGORITHMS: dict[str, ModuleType] = {"ppo": ppo, "a2c": a2c, "trpo": trpo}
+#: The registry: name -> algorithm module (each satisfies :class:`~ppo_jax.algos.base.Algorithm`).
+ALGORITHMS: dict[str, Algorithm] = {"ppo": ppo, "a2c": a2c, "trpo": trpo}  # modules, typed by the protocol
 
 
 def names() -> tuple[str, ...]:
     return tuple(ALGORITHMS)
 
 
-def get(name: str) -> ModuleType:
+def get(name: str) -> Algorithm:
     """The module of algorithm ``name``; refuses an unknown one with the known names."""
     if name not in ALGORITHMS:
         raise ValueError(f"algo={name!r} is not an algorithm; available: {', '.join(ALGORITHMS)}")

@@ -12,10 +12,10 @@ import jax
 import optax
 from flax import struct
 
-from ppo_jax import losses
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Params, Samples
-from ppo_jax.normalize import RunningStats
+from ppo_jax.core import losses
+from ppo_jax.core.normalize import RunningStats
 
 #: The config fields A2C reads, at its defaults (SB3's ``A2C``).
 SETTINGS: dict[str, Any] = dict(

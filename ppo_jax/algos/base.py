@@ -7,7 +7,7 @@ An algorithm module (``ppo``, ``a2c``, ``trpo``) provides:
 - ``Hyperparams``: a subclass of :class:`Hyperparams` with its traced numbers;
 - ``make_learner(ctx) -> Learner``: its optimiser state and its update rule.
 
-The trainer (:mod:`ppo_jax.trainer`) does everything else: rollout, values,
+The trainer (:mod:`ppo_jax.core.trainer`) does everything else: rollout, values,
 GAE, observation statistics, metrics, the chunk and the device mesh.
 """
 
@@ -15,20 +15,53 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppo_jax.networks import Networks
-from ppo_jax.normalize import RunningStats
-from ppo_jax.rollout import observe
-
-if TYPE_CHECKING:
-    from ppo_jax.config import TrainConfig
+from ppo_jax.core.networks import Networks
+from ppo_jax.core.normalize import RunningStats, network_input
 
 Params = dict[str, Any]  # {"policy": ..., "value": ...}
+
+
+class Settings(Protocol):
+    """The run settings an update rule reads: a :class:`ppo_jax.config.TrainConfig`, which
+    imports the algorithms (for their ``SETTINGS``), so they name only what they read.
+    :meth:`Hyperparams.from_config` reads the traced fields by their names as well."""
+
+    @property
+    def batch_size(self) -> int: ...
+    @property
+    def minibatch_size(self) -> int: ...
+    @property
+    def num_minibatches(self) -> int: ...
+    @property
+    def update_epochs(self) -> int: ...
+    @property
+    def num_iterations(self) -> int: ...
+    @property
+    def anneal_lr(self) -> bool: ...
+    @property
+    def normalize_observations(self) -> bool: ...
+    @property
+    def normalize_advantages(self) -> bool | None: ...
+    @property
+    def clip_value(self) -> bool | None: ...
+    @property
+    def adam_eps(self) -> float | None: ...
+    @property
+    def rmsprop_eps(self) -> float | None: ...
+    @property
+    def kl_reduction(self) -> str | None: ...
+    @property
+    def cg_max_steps(self) -> int | None: ...
+    @property
+    def line_search_steps(self) -> int | None: ...
+
+
 Metrics = dict[str, jax.Array]
 
 
@@ -46,7 +79,7 @@ class Hyperparams:
     anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
 
     @classmethod
-    def from_config(cls, cfg: TrainConfig) -> Hyperparams:
+    def from_config(cls, cfg: Settings) -> Hyperparams:
         def value(name: str) -> Any:
             if name == "anneal_iterations":
                 return cfg.num_iterations if cfg.anneal_lr else jnp.inf
@@ -97,7 +130,7 @@ class Context:
     samples; :meth:`mean` averages over devices (the identity on one device).
     """
 
-    cfg: TrainConfig
+    cfg: Settings
     networks: Networks
     axis: str | None  # mesh axis name inside shard_map; None on one device
     num_devices: int
@@ -111,15 +144,16 @@ class Context:
         """
         return pmean_packed(tree, self.axis) if self.axis else tree
 
-    def observe(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        return observe(self.cfg.normalize_observations, stats, obs)
+    def network_input(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        """``obs`` as the networks see it (normalised, with ``normalize_observations``)."""
+        return network_input(self.cfg.normalize_observations, stats, obs)
 
     def policy(self, policy_params: Any, stats: RunningStats, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """``(mean, log_std)`` of the Gaussian over raw actions."""
-        return self.networks.policy.apply(policy_params, self.observe(stats, obs))
+        return self.networks.policy.apply(policy_params, self.network_input(stats, obs))
 
     def value(self, value_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        return self.networks.value.apply(value_params, self.observe(stats, obs))
+        return self.networks.value.apply(value_params, self.network_input(stats, obs))
 
     @property
     def local_batch(self) -> int:
@@ -150,3 +184,12 @@ class Learner:
 
     init: Callable[[Params], Any]  # optimiser state of fresh parameters
     update: Update
+
+
+class Algorithm(Protocol):
+    """What an algorithm module provides (``ppo_jax.algos.ppo`` is one)."""
+
+    SETTINGS: dict[str, Any]  # its defaults of the config fields whose default is its own
+    Hyperparams: type[Hyperparams]  # its traced numbers
+
+    def make_learner(self, ctx: Context) -> Learner: ...

@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ppo_jax import losses
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Metrics, Params, Samples
-from ppo_jax.normalize import RunningStats
+from ppo_jax.core import losses
+from ppo_jax.core.normalize import RunningStats
 
 #: The config fields PPO reads, at its defaults.
 SETTINGS: dict[str, Any] = dict(

@@ -32,7 +32,7 @@ zero step); it normalises advantages by the unbiased (``N - 1``) standard
 deviation, this one by the population one (the step does not depend on the
 advantages' scale, but for conjugate gradient's absolute stopping tolerance; the
 logged surrogate, its gain and the gradient norm are ``sqrt(N / (N - 1))`` larger);
-the policy's log-std is clipped to ``[-5, 2]`` (:mod:`ppo_jax.networks`), sb3's
+the policy's log-std is clipped to ``[-5, 2]`` (:mod:`ppo_jax.core.networks`), sb3's
 is not; and ``sub_sampling_factor`` has no counterpart (sb3-contrib's default,
 1, is what runs here). sb3-contrib does not guard a non-positive or non-finite
 curvature ``s^T H s``: its step becomes NaN and every try is refused, which is
@@ -51,10 +51,10 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from ppo_jax import losses
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Params, Samples
-from ppo_jax.normalize import RunningStats
+from ppo_jax.core import losses
+from ppo_jax.core.normalize import RunningStats
 
 #: The config fields TRPO reads, at its defaults (sb3-contrib's ``TRPO``; the value
 #: function's minibatches are 128 transitions of the default 256 x 32 batch).

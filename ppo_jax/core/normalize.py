@@ -99,3 +99,8 @@ def normalize(stats: RunningStats, obs: jax.Array, clip: float = 10.0) -> jax.Ar
     """``(obs - mean) / std`` clipped to ``[-clip, clip]``; std floored at 1e-4."""
     z = (obs - stats.mean) / jnp.maximum(stats.std, 1e-4)
     return jnp.clip(z, -clip, clip)
+
+
+def network_input(normalize_observations: bool, stats: RunningStats, obs: jax.Array) -> jax.Array:
+    """The observation as the networks see it: normalised by ``stats``, or raw."""
+    return normalize(stats, obs) if normalize_observations else obs

@@ -6,7 +6,7 @@ rebuilt from the template on restore, since orbax refuses to write them.
 Each save is atomic: orbax writes into a temporary directory and renames it
 when it is complete, so a process killed during a write (``kill -9``
 included; ``tests/test_crash.py`` does it) leaves the previous checkpoint the
-latest loadable one. With several processes (:mod:`ppo_jax.distributed`)
+latest loadable one. With several processes (:mod:`ppo_jax.host.distributed`)
 every process saves and restores its share of the state into the same
 directory, which all of them must see. Each checkpoint carries a small JSON record
 (:meth:`Checkpointer.metadata`), e.g. the device count it was saved from.

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppo_jax.networks import Networks
-from ppo_jax.normalize import RunningStats, normalize
+from ppo_jax.core.networks import Networks
+from ppo_jax.core.normalize import RunningStats, network_input
 
 
 @struct.dataclass
@@ -36,16 +36,11 @@ class EpisodeSums:
     metric_sums: dict[str, jax.Array]  # per-step env metrics summed over all steps
 
 
-def observe(networks_normalize: bool, stats: RunningStats, obs: jax.Array) -> jax.Array:
-    """What the networks see: normalised observations, or the raw ones."""
-    return normalize(stats, obs) if networks_normalize else obs
-
-
 def make_policy_step(networks: Networks, normalize_observations: bool) -> Callable[..., Any]:
     """``(policy_params, stats, obs, key) -> (raw_action, log_prob, env_action)``: one stochastic act."""
 
     def act(policy_params: Any, stats: RunningStats, obs: jax.Array, key: jax.Array):
-        mean, log_std = networks.policy.apply(policy_params, observe(normalize_observations, stats, obs))
+        mean, log_std = networks.policy.apply(policy_params, network_input(normalize_observations, stats, obs))
         u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
         return u, networks.box.log_prob(mean, log_std, u), networks.box.to_env(u)
 

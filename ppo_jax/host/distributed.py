@@ -5,7 +5,7 @@
 them given, from what ``jax.distributed.initialize()`` detects of a cluster
 launcher (SLURM's ``srun``, Open MPI, Kubernetes). From then on ``jax.devices()``
 holds every process's devices; the trainer's mesh spans them
-(:func:`ppo_jax.trainer.resolve_devices`), so one compiled chunk steps each
+(:func:`ppo_jax.core.trainer.resolve_devices`), so one compiled chunk steps each
 process's share of the env batch and its collectives (gradients, statistics,
 metrics) run across processes (gloo on CPUs, NCCL on GPUs).
 

@@ -10,9 +10,8 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from ppo_jax.networks import Networks
-from ppo_jax.normalize import RunningStats
-from ppo_jax.rollout import observe
+from ppo_jax.core.networks import Networks
+from ppo_jax.core.normalize import RunningStats, network_input
 
 
 def make_policy(
@@ -21,15 +20,15 @@ def make_policy(
     """``policy(policy_params, obs_stats, obs) -> action``: the Gaussian's mean mapped into the action box."""
 
     def policy(policy_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        mean, _ = networks.policy.apply(policy_params, observe(normalize_observations, stats, obs))
+        mean, _ = networks.policy.apply(policy_params, network_input(normalize_observations, stats, obs))
         return networks.box.to_env(mean)
 
     return policy
 
 
 @struct.dataclass
-class EvalResult:
-    """One episode per environment: ``[E]`` arrays."""
+class EpisodeStats:
+    """The undiscounted returns and lengths of the evaluator's episodes, one per environment: ``[E]`` arrays."""
 
     returns: jax.Array
     lengths: jax.Array
@@ -42,8 +41,8 @@ def make_evaluator(
     normalize_observations: bool,
     episode_length: int | None = None,
     max_vmap: int | None = None,
-) -> Callable[[Any, RunningStats, jax.Array], EvalResult]:
-    """``play(policy_params, obs_stats, key) -> EvalResult``: one full episode in each of ``num_episodes`` envs.
+) -> Callable[[Any, RunningStats, jax.Array], EpisodeStats]:
+    """``play(policy_params, obs_stats, key) -> EpisodeStats``: one full episode in each of ``num_episodes`` envs.
 
     Each episode ends at its first termination or at the time limit; steps after
     that are not counted. ``max_vmap``: most envs per ``jax.vmap`` (default: the task's).
@@ -52,7 +51,7 @@ def make_evaluator(
     policy = make_policy(networks, normalize_observations)
     horizon = env.max_steps
 
-    def play(policy_params: Any, stats: RunningStats, key: jax.Array) -> EvalResult:
+    def play(policy_params: Any, stats: RunningStats, key: jax.Array) -> EpisodeStats:
         def step(carry, _):
             state, alive, ret, length = carry
             state = env.step(state, policy(policy_params, stats, state.obs))
@@ -64,6 +63,6 @@ def make_evaluator(
         state = env.reset(key)
         init = (state, jnp.ones(num_episodes, bool), jnp.zeros(num_episodes), jnp.zeros(num_episodes, jnp.int32))
         (_, _, ret, length), _ = jax.lax.scan(step, init, None, length=horizon)
-        return EvalResult(ret, length)
+        return EpisodeStats(ret, length)
 
     return play

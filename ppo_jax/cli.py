@@ -1,12 +1,15 @@
-"""Lets a command-line module double as the API function of the same name."""
+"""What the commands share: a module callable as the API function of its name, flag
+parsing (``--flag``/``--no-flag`` booleans), and the persistent compilation cache."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import types
 import typing
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -46,7 +49,9 @@ BOOL_HELP = "A boolean flag is given as --FLAG or --no-FLAG (--FLAG True and --F
 
 def _is_bool(hint: Any) -> bool:
     """``bool``, or ``bool | None`` (a setting whose default is an algorithm's)."""
-    return hint is bool or (typing.get_origin(hint) in (typing.Union, types.UnionType) and bool in typing.get_args(hint))
+    return hint is bool or (
+        typing.get_origin(hint) in (typing.Union, types.UnionType) and bool in typing.get_args(hint)
+    )
 
 
 def bool_flags(args_class: type, argv: Sequence[str]) -> list[str]:
@@ -70,3 +75,24 @@ def bool_flags(args_class: type, argv: Sequence[str]) -> list[str]:
         else:
             out.append(arg)
     return out
+
+
+def flag_value(argv: Sequence[str], flag: str) -> str | None:
+    """The value given to ``flag`` (``--flag V`` or ``--flag=V``), last one wins."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, at ``$PPO_JAX_CACHE`` or ``~/.cache/ppo_jax/xla``."""
+    import jax
+
+    path = os.environ.get("PPO_JAX_CACHE", str(Path.home() / ".cache" / "ppo_jax" / "xla"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -12,7 +12,7 @@ the algorithm averages gradients and statistics across devices
 (:meth:`~ppo_jax.algos.base.Context.mean`), so the parameters stay identical
 everywhere and an update is that of the whole batch. The train state keeps its
 global shapes, so checkpoints do not depend on the device count. Several
-processes (:mod:`ppo_jax.distributed`) are the same program: the mesh then
+processes (:mod:`ppo_jax.host.distributed`) are the same program: the mesh then
 holds every process's devices, and the collectives cross processes.
 """
 
@@ -34,11 +34,11 @@ import envs
 from ppo_jax import algos
 from ppo_jax.algos.base import Context, Hyperparams, Metrics, Params, Samples, current_learning_rate
 from ppo_jax.config import TrainConfig, check_device_split
-from ppo_jax.gae import compute_gae
-from ppo_jax.networks import Networks, make_networks
-from ppo_jax.normalize import RunningStats
-from ppo_jax.normalize import update as update_stats
-from ppo_jax.rollout import make_rollout
+from ppo_jax.core.gae import compute_gae
+from ppo_jax.core.networks import Networks, make_networks
+from ppo_jax.core.normalize import RunningStats
+from ppo_jax.core.normalize import update as update_stats
+from ppo_jax.core.rollout import make_rollout
 
 
 @struct.dataclass
@@ -140,7 +140,7 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     and of each minibatch), process by process; refuses more than are visible. The native
     backend runs on one CPU device per process (refused elsewhere).
 
-    With several processes (:mod:`ppo_jax.distributed`) every process returns the same
+    With several processes (:mod:`ppo_jax.host.distributed`) every process returns the same
     tuple, its own devices among the others'.
     """
     available = jax.local_devices()

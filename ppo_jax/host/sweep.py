@@ -1,0 +1,349 @@
+"""Sweeps: K = seeds x (grid of traced values) runs of one config as **one** compiled
+program, the chunk of :mod:`ppo_jax.core.trainer` under ``jax.vmap`` over the runs
+(``python -m ppo_jax.sweep``; what it writes: :mod:`ppo_jax.sweep`).
+
+Sizes are static and shared; what differs between runs (the seed, and the traced
+settings of :data:`ppo_jax.config.TRACED_FIELDS`) is data in the stacked train
+state, so nothing recompiles per run. :class:`StackedRuns` is the program
+:func:`ppo_jax.host.loop.train` drives; a run whose losses or parameters become
+non-finite is marked diverged there and the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from envs.wrappers import largest_divisor
+from ppo_jax.config import TRACED_FIELDS, TrainConfig
+from ppo_jax.core.evaluator import make_evaluator
+from ppo_jax.core.trainer import AXIS, Trainer, TrainState, device_mesh, make_train, resolve_backend
+from ppo_jax.host import distributed, loop
+from ppo_jax.host.logs import eval_row
+from ppo_jax.host.result import TrainResult
+from ppo_jax.host.rundir import writable
+
+SWEEP_FILE = "sweep.json"
+
+
+@dataclasses.dataclass
+class RunSummary:
+    """One run of a sweep: its settings, its evaluations and how it ended."""
+
+    name: str
+    seed: int
+    values: dict[str, Any]  # the swept settings' values
+    run_dir: Path | None
+    final_return: float  # the last evaluation's mean return (NaN if none)
+    best_return: float
+    env_steps: int
+    diverged: str | None  # the reason, if it diverged
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """What a sweep produced: one :class:`~ppo_jax.runner.TrainResult` per run (a
+    diverged run's is its last finite state), their summaries, the sweep's wall time."""
+
+    configs: list[TrainConfig]
+    runs: list[TrainResult]
+    summaries: list[RunSummary]
+    sweep_dir: Path | None
+    wall_s: float
+
+    def table(self) -> str:
+        return summary_markdown(self.summaries, self.configs[0], self.wall_s)
+
+
+def plan(
+    base: TrainConfig, seeds: Sequence[int], values: Mapping[str, Sequence[Any]] | None = None
+) -> list[TrainConfig]:
+    """The configs of a sweep: every seed for every combination of ``values``
+    (``{traced field: [v1, v2, ...]}``), in that order; each is validated."""
+    values = dict(values or {})
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("a sweep needs at least one seed (--seeds N)")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {seeds} repeat a seed; give each once")
+    for name, vals in values.items():
+        if name not in TRACED_FIELDS:
+            if name in {f.name for f in dataclasses.fields(TrainConfig)}:
+                raise ValueError(
+                    f"{name} shapes the compiled program (or is not a number it reads), so runs with different "
+                    f"values cannot share one; sweep only traced settings ({', '.join(TRACED_FIELDS)}), "
+                    f"or run one sweep per {name}"
+                )
+            raise ValueError(f"{name} is not a setting; traced settings: {', '.join(TRACED_FIELDS)}")
+        if not vals:
+            raise ValueError(f"{name}: no values given")
+        if len(set(vals)) != len(vals):
+            raise ValueError(f"{name} values {list(vals)} repeat a value")
+    names = list(values)
+    configs = []
+    for combo in itertools.product(*(values[n] for n in names)):
+        for seed in seeds:
+            configs.append(base.replace(seed=seed, resume=None, run_name=None, **dict(zip(names, combo, strict=True))))
+    return configs
+
+
+def run_name(cfg: TrainConfig, swept: Sequence[str]) -> str:
+    """``{env}_{algo}_s{seed}`` and each swept setting's ``name=value``."""
+    parts = [f"{cfg.env}_{cfg.algo}_s{cfg.seed}"] + [f"{n}={getattr(cfg, n)!r}" for n in swept]
+    return "_".join(parts)
+
+
+# --------------------------------------------------------------------------- the program
+
+
+def over_runs(fn: Callable[..., Any], n: int, group: int) -> Callable[..., Any]:
+    """``fn`` over the leading (run) axis of its arguments: ``vmap`` in groups of ``group``."""
+    if group == n:
+        return jax.vmap(fn)
+
+    def mapped(*args: Any) -> Any:
+        split = lambda x: x.reshape((n // group, group) + x.shape[1:])  # noqa: E731
+        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(split, args))
+        return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), out)
+
+    return mapped
+
+
+def stack(trees: Sequence[Any]) -> Any:
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+@dataclasses.dataclass(frozen=True)
+class StackedRuns:
+    """A :class:`~ppo_jax.host.loop.Program` of K runs: each steps its whole env batch on
+    one device, the runs spread over the devices when their number divides; ``group``
+    runs are vmapped together on a device, more are ``lax.map``-ped in groups of it."""
+
+    trainer: Trainer
+    k: int
+    devices: tuple[Any, ...]
+    group: int
+    chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
+    evaluate: Callable[[Any, Any, jax.Array], Any]
+    devices_per_run: int = 1
+
+    @classmethod
+    def build(cls, base: TrainConfig, k: int) -> StackedRuns:
+        import envs
+
+        task = envs.make(base.env, backend=base.backend, **base.env_kwargs)
+        if base.backend == "native":
+            n_dev = 1  # one mujoco.batch call steps every env of every run
+        else:
+            available = len(jax.local_devices())
+            n_dev = min(available, base.num_devices or available)
+            while k % n_dev:
+                n_dev -= 1
+        local = k // n_dev
+        # The envs of all runs on one device count against the task's max_vmap.
+        limit = getattr(task, "max_vmap", None)
+        group = local if limit is None else largest_divisor(local, limit)
+        inner = None if limit is None else max(1, limit // group)
+        trainer = make_train(base.replace(num_devices=1), task=task, max_vmap=inner)
+        play = make_evaluator(
+            task, trainer.networks, base.num_eval_envs, base.normalize_observations, base.episode_length, inner
+        )
+        chunk, evaluate = over_runs(trainer.chunk, local, group), over_runs(play, local, group)
+        devices = tuple(jax.local_devices()[:n_dev])
+        if n_dev > 1:
+            mesh, split = device_mesh(devices), PartitionSpec(AXIS)
+            chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(split,), out_specs=(split, split), check_vma=False)
+            evaluate = jax.shard_map(
+                evaluate, mesh=mesh, in_specs=(split, split, split), out_specs=split, check_vma=False
+            )
+        return cls(trainer, k, devices, group, jax.jit(chunk, donate_argnums=0), jax.jit(evaluate))
+
+    def place(self, tree: Any) -> Any:
+        if len(self.devices) == 1:
+            return jax.device_put(tree, self.devices[0])
+        # a jitted identity, as Trainer.place does (a device_put across host devices can hang)
+        split = NamedSharding(device_mesh(self.devices), PartitionSpec(AXIS))
+        return jax.jit(lambda t: t, out_shardings=jax.tree.map(lambda _: split, tree))(tree)
+
+    def assemble(self, states: Sequence[TrainState], configs: Sequence[TrainConfig]) -> TrainState:
+        # One init per run, not a vmap of it: the orthogonal initialisers' QR under vmap is
+        # jaxlib's batched LAPACK, which can hang on several host devices (see max_vmap).
+        hparams = stack([type(s.hparams).from_config(c) for s, c in zip(states, configs, strict=True)])
+        return self.place(stack(states).replace(hparams=hparams))
+
+    def metrics_of(self, metrics: loop.Metrics, i: int) -> loop.Metrics:
+        return {name: v[i] for name, v in metrics.items()}
+
+    def states_of(self, state: TrainState) -> list[TrainState]:
+        host = jax.device_get(state)
+        return [jax.tree.map(lambda x: x[i], host) for i in range(self.k)]  # noqa: B023
+
+    def compile(self, state: TrainState, eval_keys: Sequence[jax.Array]) -> loop.Compiled:
+        t0 = time.perf_counter()
+        chunk = self.chunk.lower(state).compile()
+        compile_s = time.perf_counter() - t0
+        keys = self.place(jnp.stack(list(eval_keys)))
+        evaluate = self.evaluate.lower(state.params["policy"], state.obs_stats, keys).compile()
+        split = jax.jit(jax.vmap(jax.random.split))
+
+        def evaluate_runs(state: TrainState) -> list[dict[str, float]]:
+            nonlocal keys
+            both = split(keys)
+            keys, now = self.place(both[:, 0]), self.place(both[:, 1])
+            res = jax.device_get(evaluate(state.params["policy"], state.obs_stats, now))
+            return [eval_row(res.returns[i], res.lengths[i]) for i in range(self.k)]
+
+        cfg = self.trainer.config
+        message = (
+            f"{self.k} runs of {cfg.env} ({cfg.algo}): compiled in {compile_s:.1f}s ({cfg.num_envs} envs x "
+            f"{cfg.unroll_length} steps per run, {len(self.devices)} device(s), runs vmapped {self.group} at a time)"
+        )
+        return loop.Compiled(chunk, evaluate_runs, message)
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+def sweep(
+    cfg: TrainConfig,
+    seeds: int | Sequence[int] = 3,
+    values: Mapping[str, Sequence[Any]] | None = None,
+    *,
+    name: str | None = None,
+    resume: str | Path | None = None,
+    progress_fn: Callable[[int, int], None] | None = None,
+    log: Callable[[str], None] = print,
+) -> SweepResult:
+    """Trains every run of :func:`plan` (``seeds``: a count from ``cfg.seed``, or the
+    seeds) as one compiled program, to ``cfg.total_timesteps`` env steps each.
+
+    Writes under ``cfg.output_dir/name`` (nothing if ``cfg.output_dir`` is ``None``):
+    ``sweep.json`` and a run directory per run (:func:`ppo_jax.sweep.sweep` adds the summary).
+    ``resume``: a sweep directory to continue (its ``sweep.json`` gives the runs;
+    ``cfg.total_timesteps`` may be raised). ``progress_fn(env_steps, total)`` is
+    called after every chunk with each run's env steps so far.
+    """
+    if distributed.launch_settings(cfg) and cfg.num_processes != 1:
+        raise ValueError(
+            "a sweep runs in one process (its runs share one program there); drop --coordinator-address, "
+            "--num-processes and --process-id, or train one run on several processes with ppo_jax.train"
+        )
+    if resume is not None:
+        sweep_dir: Path | None = Path(resume)
+        spec = read_spec(sweep_dir)
+        base = TrainConfig.from_json(json.dumps(spec["base"]))
+        base = base.replace(total_timesteps=cfg.total_timesteps, progress=cfg.progress)
+        seeds, values = spec["seeds"], spec["values"]
+    else:
+        base = resolve_backend(cfg, log)
+        seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else list(seeds)
+        sweep_dir = _new_sweep_dir(base, name) if base.output_dir is not None else None
+    configs = plan(base, seeds, values)
+    swept = list(values or {})
+    names = [run_name(c, swept) for c in configs]
+    if sweep_dir is not None:
+        configs = [c.replace(output_dir=str(sweep_dir), run_name=n) for c, n in zip(configs, names, strict=True)]
+        if resume is None:
+            spec = {"base": json.loads(base.to_json()), "seeds": seeds, "values": values or {}, "runs": names}
+            (sweep_dir / SWEEP_FILE).write_text(json.dumps(spec, indent=2))
+    runs = [loop.Run(c, sweep_dir / n if sweep_dir is not None else None) for c, n in zip(configs, names, strict=True)]
+
+    def after_chunk(iteration: int, metrics: Any, ev: Any) -> None:
+        if progress_fn is not None:
+            progress_fn(iteration * base.batch_size, base.num_iterations * base.batch_size)
+
+    program = StackedRuns.build(base, len(configs))
+    log(f"sweep of {len(configs)} runs ({', '.join(swept) or 'seeds'}) in {sweep_dir or 'memory'}")
+    outcome = loop.train(
+        program,
+        runs,
+        resume=sweep_dir if resume is not None else None,
+        on_divergence="mark",
+        after_chunk=after_chunk,
+        log=log,
+    )
+    summaries = [
+        _summary(n, c, swept, r, bad)
+        for n, c, r, bad in zip(names, configs, outcome.results, outcome.diverged, strict=True)
+    ]
+    return SweepResult(configs, outcome.results, summaries, sweep_dir, outcome.wall_s)
+
+
+def read_spec(sweep_dir: Path) -> dict[str, Any]:
+    """A sweep directory's ``sweep.json`` (what was swept)."""
+    if not (sweep_dir / SWEEP_FILE).exists():
+        raise FileNotFoundError(f"--resume {sweep_dir}: no sweep there ({SWEEP_FILE} is missing)")
+    return json.loads((sweep_dir / SWEEP_FILE).read_text())
+
+
+def _new_sweep_dir(base: TrainConfig, name: str | None) -> Path:
+    name = name or f"sweep_{base.env}_{base.algo}_{time.strftime('%Y%m%d-%H%M%S')}"
+    path = Path(base.output_dir) / name
+    if (path / SWEEP_FILE).exists():
+        raise FileExistsError(f"sweep directory {path} already holds a sweep; pass --resume {path} to continue it")
+    return writable(path, "sweep directory")
+
+
+def _summary(name: str, cfg: TrainConfig, swept: Sequence[str], res: TrainResult, diverged: str | None) -> RunSummary:
+    returns = res.evals["return"]
+    steps = int(res.metrics["env_steps"][-1]) if len(res.metrics.get("env_steps", [])) else 0
+    return RunSummary(
+        name,
+        cfg.seed,
+        {n: getattr(cfg, n) for n in swept},
+        res.run_dir,
+        float(returns[-1]) if len(returns) else math.nan,
+        float(np.max(returns)) if len(returns) else math.nan,
+        steps,
+        diverged,
+    )
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def _mean_std(xs: Sequence[float]) -> str:
+    xs = [x for x in xs if math.isfinite(x)]
+    if not xs:
+        return "n/a"
+    return f"{np.mean(xs):.1f} +- {np.std(xs):.1f}" if len(xs) > 1 else f"{xs[0]:.1f}"
+
+
+def summary_markdown(summaries: Sequence[RunSummary], base: TrainConfig, wall_s: float) -> str:
+    """The per-run table and, with several seeds, the per-setting one (mean +- std over seeds)."""
+    swept = list(summaries[0].values)
+    head = ["run", "seed", *swept, "env steps", "final eval return", "best eval return", "status"]
+    lines = [
+        f"# Sweep: {base.env} ({base.algo}, {base.backend}), {len(summaries)} runs in {wall_s:.0f} s",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for s in summaries:
+        cells = [s.name, str(s.seed), *(repr(s.values[n]) for n in swept), f"{s.env_steps:,}"]
+        cells += [f"{s.final_return:.1f}", f"{s.best_return:.1f}", f"diverged: {s.diverged}" if s.diverged else "ok"]
+        lines.append("| " + " | ".join(cells) + " |")
+    groups: dict[tuple[Any, ...], list[RunSummary]] = {}
+    for s in summaries:
+        groups.setdefault(tuple(s.values[n] for n in swept), []).append(s)
+    if any(len(g) > 1 for g in groups.values()):
+        head = [*swept, "seeds", "final eval return (mean +- std)", "best eval return (mean +- std)", "diverged"]
+        lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for key, group in groups.items():
+            cells = [repr(v) for v in key] + [str(len(group))]
+            ok = [g for g in group if not g.diverged]
+            cells += [_mean_std([g.final_return for g in ok]), _mean_std([g.best_return for g in ok])]
+            cells.append(str(len(group) - len(ok)))
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
