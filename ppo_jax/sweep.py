@@ -128,7 +128,7 @@ def parse(argv: Sequence[str]) -> tuple[TrainConfig, list[int], dict[str, list[A
     ``--seeds N`` runs seeds ``--seed`` .. ``--seed + N - 1`` (default 3); ``--name``
     names the sweep directory under ``--output-dir``; ``--resume SWEEP_DIR`` continues one.
     """
-    from ppo_jax import train
+    from ppo_jax.train import parse as parse_train
 
     argv = list(argv)
     rest: list[str] = []
@@ -170,7 +170,7 @@ def parse(argv: Sequence[str]) -> tuple[TrainConfig, list[int], dict[str, list[A
     for flag in ("--run-name",):
         if flag_value(rest, flag):
             raise ValueError(f"{flag} names a single run; a sweep names its runs, use --name for the sweep directory")
-    cfg = train.parse(rest)
+    cfg = parse_train(rest)
     seeds = list(range(cfg.seed, cfg.seed + n_seeds))
     plan(cfg, seeds, values)  # refuses what cannot be swept before anything compiles
     return cfg, seeds, values, name, resume

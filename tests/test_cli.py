@@ -58,9 +58,9 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
     ],
 )
 def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, capsys):
-    from ppo_jax import train
+    from ppo_jax.train import main
 
-    assert train.main(args) == 2  # in this process: an exception escaping main would fail the test
+    assert main(args) == 2  # in this process: an exception escaping main would fail the test
     err = capsys.readouterr().err
     assert re.search(pattern, err) and "Traceback" not in err, err
 
@@ -154,18 +154,18 @@ def test_the_command_modules_are_reachable_from_the_package(subprocess_env):
 
 
 def test_boolean_flags_take_the_forms_users_type(capsys):
-    from ppo_jax import train
     from ppo_jax.cli import BOOL_HELP, parse_command
     from ppo_jax.compare import CompareArgs
     from ppo_jax.plot import PlotArgs
+    from ppo_jax.train import parse
 
-    cfg = train.parse(["--env", "pointmass", "--no-progress", "--wandb", "--anneal-lr", "--no-normalize-advantages"])
+    cfg = parse(["--env", "pointmass", "--no-progress", "--wandb", "--anneal-lr", "--no-normalize-advantages"])
     assert (cfg.progress, cfg.wandb, cfg.anneal_lr, cfg.normalize_advantages) == (False, True, True, False)
-    cfg = train.parse(["--env", "pointmass", "--progress", "False", "--clip-value", "--normalize-observations", "true"])
+    cfg = parse(["--env", "pointmass", "--progress", "False", "--clip-value", "--normalize-observations", "true"])
     assert (cfg.progress, cfg.clip_value, cfg.normalize_observations) == (False, True, True)
-    assert train.parse(["--env", "pointmass", "--anneal-lr", "--seed", "3"]).seed == 3  # a bare flag takes no value
+    assert parse(["--env", "pointmass", "--anneal-lr", "--seed", "3"]).seed == 3  # a bare flag takes no value
     assert parse_command(CompareArgs, ["--quick"]).quick and not parse_command(CompareArgs, ["--no-quick"]).quick
     assert parse_command(PlotArgs, ["run"]).run_dirs == ("run",)
     with pytest.raises(SystemExit):
-        train.parse(["--help"])
+        parse(["--help"])
     assert BOOL_HELP in " ".join(capsys.readouterr().out.split())

@@ -281,16 +281,18 @@ class _Books:
         return out
 
 
-def _prepare(program: Program, runs: Sequence[Run], resume: Path | None, changes: Sequence[str], log: Any) -> Any:
+def _prepare(
+    program: Program, runs: Sequence[Run], home: Path | None, resuming: bool, changes: Sequence[str], log: Any
+) -> Any:
     """``(checkpointers, state, start, diverged, compiled)``: the starting state (logged
     when resumed), each run's ``config.json``, the compiled program."""
     cfg, k = runs[0].config, program.k
     checkpointers = [Checkpointer(r.run_dir / "checkpoints") if r.run_dir is not None else None for r in runs]
-    state, start, diverged = _start(program, runs, checkpointers, resume is not None, log)
+    state, start, diverged = _start(program, runs, checkpointers, resuming, log)
     if start:
         per_run = " per run" if k > 1 else ""
         new = f"; new values: {', '.join(changes)}" if changes else ""
-        log(f"resumed {resume} at iteration {start} ({start * cfg.batch_size:,} env steps{per_run}){new}")
+        log(f"resumed {home} at iteration {start} ({start * cfg.batch_size:,} env steps{per_run}){new}")
         note = device_change(checkpointers[0].metadata(), program.devices_per_run)
         if note:
             log(f"note: {note}")
@@ -308,21 +310,24 @@ def train(
     program: Program,
     runs: Sequence[Run],
     *,
-    resume: Path | None = None,
+    home: Path | None = None,
+    resuming: bool = False,
     on_divergence: Literal["raise", "mark"] = "raise",
     changes: Sequence[str] = (),
     after_chunk: AfterChunk | None = None,
     log: Callable[[str], None] = print,
 ) -> Outcome:
     """Trains ``runs`` (``program.k`` of them, sharing ``runs[0].config``'s sizes) to its
-    ``total_timesteps``; ``resume``: the directory ``--resume`` takes, when continuing.
+    ``total_timesteps``, or continues them (``resuming``). ``home``: the directory ``--resume``
+    takes (the sweep's; by default the one run's).
 
     ``changes``: the traced settings a resume changes (logged). ``after_chunk(iteration,
     each run's metrics, each run's evaluation or None)`` is called after every chunk.
     """
     t_setup = time.perf_counter()
     cfg, k = runs[0].config, program.k
-    checkpointers, state, start, diverged, compiled = _prepare(program, runs, resume, changes, log)
+    home = home or runs[0].run_dir
+    checkpointers, state, start, diverged, compiled = _prepare(program, runs, home, resuming, changes, log)
     chunks = max(0, math.ceil((cfg.num_iterations - start) / cfg.iterations_per_chunk))
     it = start  # the live runs' iteration (a diverged run restored from an older checkpoint lags)
     saves = _Saves(cfg, checkpointers, program, start if start else -1)
@@ -364,13 +369,13 @@ def train(
                 raise Interrupted(signum)
         except KeyboardInterrupt as err:
             with signals.deferred(reraise=False):  # a second Ctrl-C or SIGTERM does not cut the save
-                log("\n" + _save_interrupted(program, saves, state, it, diverged, err, resume or runs[0].run_dir))
+                log("\n" + _save_interrupted(program, saves, state, it, diverged, err, home))
             raise
         except (jax.errors.JaxRuntimeError, ValueError) as err:
             if not distributed.lost_peer(err):
                 raise
             lost = True
-            raise _process_lost(err, saves, resume or runs[0].run_dir) from err
+            raise _process_lost(err, saves, home) from err
         finally:
             books.close()
             for ckpt in checkpointers:

@@ -105,7 +105,7 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
     outcome = loop.train(
         OneRun(make_train(cfg)),
         [loop.Run(cfg, run_dir)],
-        resume=run_dir if saved is not None else None,
+        resuming=saved is not None,
         changes=traced_changes(saved, cfg) if saved is not None else (),
         after_chunk=after_chunk,
         log=log,

@@ -268,7 +268,8 @@ def sweep(
     outcome = loop.train(
         program,
         runs,
-        resume=sweep_dir if resume is not None else None,
+        home=sweep_dir,
+        resuming=resume is not None,
         on_divergence="mark",
         after_chunk=after_chunk,
         log=log,
