@@ -41,8 +41,6 @@ docs/ARCHITECTURE.md, Solver settings).
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 from typing import Any
 
@@ -52,13 +50,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-# MJX prints "Failed to import warp" to stdout when its optional GPU backend is
-# absent; the JAX implementation is what runs here, so keep the message out of logs.
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx
-
 from envs import PHYSICS_OPTIONS, check_backend
 from envs.base import Env, State
+from envs.mjx import MjxPhysics, mjx
 
 SOLVERS: dict[str, mujoco.mjtSolver] = {
     "newton": mujoco.mjtSolver.mjSOL_NEWTON,
@@ -157,8 +151,6 @@ class MujocoEnv(Env):
         self.init_qpos: np.ndarray = mj_model.qpos0.copy()  # float64, as Gymnasium's
         self.init_qvel: np.ndarray = np.zeros(mj_model.nv)
         if backend == "mjx":
-            from envs.mjx import MjxPhysics
-
             self.physics: Any = MjxPhysics(self)
         else:
             from envs.native import NativePhysics
