@@ -76,6 +76,10 @@ class Program(Protocol):
         """Run ``i``'s metrics of a chunk (``[iterations_per_chunk]`` each)."""
         ...
 
+    def runs_of(self, state: TrainState) -> list[TrainState]:
+        """Each run's state as it lies on the devices (what its checkpoint saves)."""
+        ...
+
     def states_of(self, state: TrainState) -> list[TrainState]:
         """Each run's state, whole on this process."""
         ...
@@ -147,7 +151,7 @@ class _Saves:
             i for i, c in enumerate(self.checkpointers) if c is not None and not skip[i] and self.last[i] != iteration
         ]
         if runs:
-            states = self.program.states_of(state) if self.program.k > 1 else [state]
+            states = self.program.runs_of(state)
             for i in runs:
                 self.checkpointers[i].save(iteration, states[i], self.record)
                 self.last[i] = iteration
@@ -352,7 +356,8 @@ def train(
                     books.check(mine, it0, raises)
                     due = is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0)
                     ev = compiled.evaluate(state) if due else None
-                    books.record(mine, it0, time.perf_counter() - wall0, ev)
+                    wall = time.perf_counter() - wall0
+                    books.record(mine, it0, wall, ev)
                     it = it0 + cfg.iterations_per_chunk
                     # One small collective per chunk: any process's signal, process 0's clock.
                     flags = distributed.agree([signals.take() or 0, saves.due(it)])
@@ -360,7 +365,7 @@ def train(
                         raise Interrupted(int(flags[:, 0][flags[:, 0] > 0][0]))
                     if not is_last and flags[0, 1]:
                         saves.save(state, it, diverged)
-                    books.progress(it, time.perf_counter() - wall0, mine)
+                    books.progress(it, wall, mine)
                     if after_chunk is not None:
                         after_chunk(it, mine, ev)
                 saves.save(state, it, diverged)

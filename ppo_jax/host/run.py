@@ -43,6 +43,9 @@ class OneRun:
     def metrics_of(self, metrics: loop.Metrics, i: int) -> loop.Metrics:
         return metrics
 
+    def runs_of(self, state: TrainState) -> list[TrainState]:
+        return [state]
+
     def states_of(self, state: TrainState) -> list[TrainState]:
         return [distributed.to_host(state)]
 

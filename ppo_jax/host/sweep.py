@@ -15,6 +15,7 @@ import dataclasses
 import itertools
 import json
 import math
+import operator
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -185,9 +186,12 @@ class StackedRuns:
     def metrics_of(self, metrics: loop.Metrics, i: int) -> loop.Metrics:
         return {name: v[i] for name, v in metrics.items()}
 
+    def runs_of(self, state: TrainState) -> list[TrainState]:
+        return [jax.tree.map(operator.itemgetter(i), state) for i in range(self.k)]
+
     def states_of(self, state: TrainState) -> list[TrainState]:
         host = jax.device_get(state)
-        return [jax.tree.map(lambda x: x[i], host) for i in range(self.k)]  # noqa: B023
+        return [jax.tree.map(operator.itemgetter(i), host) for i in range(self.k)]
 
     def compile(self, state: TrainState, eval_keys: Sequence[jax.Array]) -> loop.Compiled:
         t0 = time.perf_counter()
