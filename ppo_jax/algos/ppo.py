@@ -81,9 +81,17 @@ def sgd_step(ctx: Context, params: Params, opt_state: Any, mb: Samples, stats: R
 
 
 def minibatch_step(ctx: Context, stats, hp, lr, carry, mb: Samples):
-    """``sgd_step``, or nothing once the epochs have stopped (metrics then count as 0)."""
+    """``sgd_step``, or nothing once the epochs have stopped (metrics then count as 0).
+
+    Without a KL bound (``target_kl=None``) the epochs never stop, and the step is taken
+    as it is: a ``lax.cond`` would copy the parameters and both Adam moments into its
+    result on every step (about a tenth of a 64-sample step of 256x256 networks).
+    """
     params, opt_state, stopped = carry
     step = functools.partial(sgd_step, ctx)
+    if ctx.cfg.target_kl is None:
+        params, opt_state, m = step(params, opt_state, mb, stats, hp, lr)
+        return (params, opt_state, stopped), (m, jnp.float32(1.0))
 
     def apply(args):
         params, opt_state, m = step(*args, mb, stats, hp, lr)
