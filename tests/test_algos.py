@@ -241,11 +241,16 @@ def test_rejected_step_leaves_the_policy_unchanged():
 
 
 @pytest.mark.slow
-def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one():
+@pytest.mark.parametrize("target_kl", [None, 1e9])
+def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one(target_kl):
     """Two epochs of four minibatches against a plain loop: each epoch's permutation (the
     epoch's key, as the learner splits it), each minibatch's advantages normalised over that
-    minibatch in numpy, ``losses.ppo_loss``'s gradient, clipping and Adam, one step at a time."""
-    cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=4, update_epochs=2)
+    minibatch in numpy, ``losses.ppo_loss``'s gradient, clipping and Adam, one step at a time.
+    Without a KL bound the step is taken directly; with one that never binds, inside the
+    branch that early stopping needs: both are that loop."""
+    cfg = TrainConfig(
+        env="pointmass", num_envs=8, unroll_length=8, num_minibatches=4, update_epochs=2, target_kl=target_kl
+    )
     networks = make_networks(cfg, 2, -np.ones(2), np.ones(2))
     ctx = Context(cfg, networks, None, 1)
     params, stats, samples = fake_samples(ctx, 64, jax.random.PRNGKey(5))

@@ -62,6 +62,19 @@ def test_each_run_of_a_sweep_equals_its_separate_run(tmp_path):
     assert json.loads((sweep_dir / "sweep.json").read_text())["values"] == {"learning_rate": [1e-3, 1e-2]}
 
 
+@pytest.mark.slow
+def test_a_swept_kl_bound_stops_the_epochs_of_the_runs_that_have_one():
+    """The base config has no KL bound (PPO's epochs then never stop, and the compiled step
+    has no stopping branch); sweeping ``target_kl`` still stops each bounded run's epochs."""
+    epochs, mbs = 4, 2
+    base = small(update_epochs=epochs, num_minibatches=mbs, learning_rate=1e-2, output_dir=None, num_devices=1)
+    assert base.target_kl is None
+    result = sweep(base, [0], {"target_kl": [1e-9, 1e9]}, log=lambda _: None)
+    tight, loose = (np.asarray(r.metrics["train/minibatch_updates"])[1:] for r in result.runs)
+    np.testing.assert_array_equal(tight, mbs)  # one epoch, then stop
+    np.testing.assert_array_equal(loose, epochs * mbs)
+
+
 def test_settings_that_shape_the_program_are_refused():
     with pytest.raises(ValueError, match="num_envs shapes the compiled program"):
         plan(small(), [0], {"num_envs": [8, 16]})

@@ -267,7 +267,11 @@ def sweep(
         if progress_fn is not None:
             progress_fn(iteration * base.batch_size, base.num_iterations * base.batch_size)
 
-    program = StackedRuns.build(base, len(configs))
+    # Whether PPO's epochs can stop early shapes the program (ppo.minibatch_step); the bound itself is
+    # traced, so one program serves every run once any run has one (a run without gets +inf).
+    bounded = next((c.target_kl for c in configs if c.target_kl is not None), None)
+    shaping = base if base.target_kl is not None or bounded is None else base.replace(target_kl=bounded)
+    program = StackedRuns.build(shaping, len(configs))
     log(f"sweep of {len(configs)} runs ({', '.join(swept) or 'seeds'}) in {sweep_dir or 'memory'}")
     outcome = loop.train(
         program,
