@@ -23,7 +23,7 @@ global-norm clipping and Adam. Measured in one process, the candidates timed in 
 - ``chunk``: the whole compiled chunk of that layout on the native backend (rollout,
   GAE, update), per env step, and the update's share of it.
 
-``--profile`` adds JAX's profiler over ``ours`` with XLA:CPU's per-op trace events: the
+``--profile`` adds JAX's profiler over ``ours`` and ``ours+kl_stop`` with XLA:CPU's per-op trace events: the
 step's time per kind of op (matrix products, Adam's elementwise passes, copies, ...).
 ``--flags`` reruns ``ours``, ``bare`` and ``dots`` in a child process per set of XLA flags.
 """
@@ -275,14 +275,15 @@ def main() -> None:
         f"{512 / (per_step['dots'] * 160):.0f}"
     )
     if args.profile:
-        fn, fargs, n = steps["ours"]
-        env = os.environ.get("XLA_FLAGS", "")
-        if "xla_cpu_enable_xprof_traceme" not in env:
+        if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):
             print("(--profile: per-op events need XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true)")
-        result["profile_us_per_step"] = profile(fn, fargs, n)
-        print("ours, per Adam step by kind of op (thread time, profiler on):")
-        for k, v in result["profile_us_per_step"].items():
-            print(f"  {k:34s} {v:7.1f} us")
+        result["profile_us_per_step"] = {}
+        for name in ("ours", "ours+kl_stop"):
+            fn, fargs, n = steps[name]
+            result["profile_us_per_step"][name] = kinds = profile(fn, fargs, n)
+            print(f"{name}, per Adam step by kind of op (thread time, profiler on):")
+            for k, v in kinds.items():
+                print(f"  {k:34s} {v:7.1f} us")
     if args.flags:
         result["flags"] = {}
         print("under XLA flags (a child process each; us per 64-sample step):")

@@ -1,14 +1,17 @@
-"""Wall time to a Gymnasium-scored return on a MuJoCo task: ppo_jax (each backend), Brax's PPO and Stable-Baselines3 PPO.
+"""Wall time to a Gymnasium-scored return on a MuJoCo task: ppo_jax (each backend), Brax's PPO,
+Stable-Baselines3 PPO (PyTorch) and SBX PPO (Stable-Baselines in JAX).
 
-    python scripts/time_to_result.py [--env halfcheetah] [--trainers ppo_jax ppo_jax_mjx brax sb3]
-        [--target R] [--budget-min 20] [--episodes 5] [--seed 0] [--json PATH] [--cache]
+    python scripts/time_to_result.py [--env halfcheetah] [--trainers ppo_jax ppo_jax_mjx brax sb3 sbx]
+        [--target R] [--budget-min 20] [--episodes 5] [--seeds 0 1 2] [--json PATH] [--cache]
         [--ppo-jax KEY=VALUE ...]
 
-Needs the ``bench`` extra for ``sb3`` (``pip install torch==2.13.0`` first on a
-CPU-only machine, then ``pip install -e '.[bench]'``).
+``brax``, ``sb3`` and ``sbx`` need the ``bench`` extra (on a CPU-only machine
+``pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu`` first,
+then ``pip install -c constraints.txt -e '.[bench]'``); a trainer whose packages are
+missing is skipped with a message saying what to install.
 
-The trainers run one after another, each in its own child process, on the same
-machine. Each child's clock starts when the child starts (imports and compiling
+The trainers run one after another (for each seed of ``--seeds``), each in its own
+child process, on the same machine. Each child's clock starts when the child starts (imports and compiling
 included) and is stopped while it scores. Training stops at the first score
 at or above ``--target``, or at the first score after ``--budget-min`` minutes
 of training time (each trainer trains at least once).
@@ -44,6 +47,12 @@ Settings, each trainer's own recommended ones for the task:
   (:data:`SB3_ZOO`; one env, ``VecNormalize``; HumanoidStandup gets SB3's
   defaults with ``VecNormalize``, not the Zoo's 10M-step HumanoidStandup-v2
   entry) on the native Gymnasium env, scored every 20,480 env steps.
+- ``sbx``: the same settings, environment and scoring on SBX's PPO (``sbx-rl``:
+  flax networks and an optax Adam, one jitted minibatch update at a time).
+
+The summary gives, per trainer, the seeds that reached the target, the mean +- std
+of their time to it, and each trainer's time and training rate (env steps per
+second of training time) over ppo_jax's.
 """
 
 from __future__ import annotations
@@ -67,7 +76,13 @@ START = time.perf_counter()  # the child's clock: before jax, torch or MuJoCo ar
 
 from ppo_jax.presets import PUBLISHED  # noqa: E402  (imports jax: after START, on every child's clock)
 
-TRAINERS = ("ppo_jax", "ppo_jax_mjx", "brax", "sb3")
+TRAINERS = ("ppo_jax", "ppo_jax_mjx", "brax", "sb3", "sbx")
+#: The modules each trainer needs beyond the project's own dependencies, and how to get them.
+EXTRAS: dict[str, tuple[tuple[str, ...], str]] = {
+    "brax": (("brax",), "pip install -c constraints.txt -e '.[bench]'"),
+    "sb3": (("torch", "stable_baselines3"), "the bench extra (see this script's docstring)"),
+    "sbx": (("sbx",), "the bench extra (see this script's docstring)"),
+}
 SCORE_SEED = 10_000
 
 #: The target of each task: its best published 1M-step PPO return, the first entry of
@@ -313,23 +328,42 @@ SB3_ZOO: dict[str, dict[str, Any]] = {
 }
 
 
-def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import VecNormalize
-    from torch import nn
-
-    settings = dict(SB3_ZOO[run.task])
+def zoo_settings(task: str, relu: Callable[..., Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """:data:`SB3_ZOO`'s ``(PPO keywords, policy keywords)`` for ``task``, with ``relu`` as
+    the activation where the Zoo asks for ReLU (torch's or flax's)."""
+    settings = dict(SB3_ZOO[task])
     policy_kwargs = dict(settings.pop("policy"))
     if policy_kwargs.pop("relu", False):
-        policy_kwargs["activation_fn"] = nn.ReLU
+        policy_kwargs["activation_fn"] = relu
     if "net_arch" in policy_kwargs:
         policy_kwargs["net_arch"] = dict(pi=policy_kwargs["net_arch"], vf=policy_kwargs["net_arch"])
+    return settings, policy_kwargs
+
+
+def run_stable_baselines(run: Run, seed: int, jax_version: bool, score_every: int = 20_480) -> None:
+    """SB3's PPO (PyTorch on one thread) or, with ``jax_version``, SBX's, on RL Zoo's settings."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if jax_version:
+        import flax.linen as nn
+        from sbx import PPO
+
+        relu = nn.relu
+    else:
+        import torch
+        from stable_baselines3 import PPO
+        from torch import nn
+
+        torch.set_num_threads(1)  # its fastest here: ~490 env steps/s against ~430 with two threads
+        relu = nn.ReLU
+    settings, policy_kwargs = zoo_settings(run.task, relu)
     env = VecNormalize(make_vec_env(env_id(run.task), n_envs=1, seed=seed))
-    model = PPO("MlpPolicy", env, seed=seed, device="cpu", policy_kwargs=policy_kwargs, **settings)
+    extra = {} if jax_version else {"device": "cpu"}
+    model = PPO("MlpPolicy", env, seed=seed, policy_kwargs=policy_kwargs, **settings, **extra)
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        return model.predict(env.normalize_obs(obs), deterministic=True)[0]
+        return np.asarray(model.predict(env.normalize_obs(obs), deterministic=True)[0])
 
     if run.score(0, policy):
         return
@@ -345,14 +379,58 @@ def run_sb3(run: Run, seed: int, score_every: int = 20_480) -> None:
 def child(name: str, args: argparse.Namespace) -> None:
     overrides = args.ppo_jax if name.startswith("ppo_jax") else []
     run = Run(name, args.env, args.target, args.budget_min * 60, args.episodes, overrides)
+    seed = args.seeds[0]
     if name in ("ppo_jax", "ppo_jax_mjx"):
         backend = "native" if name == "ppo_jax" else "mjx"
-        run_ppo_jax(run, args.seed, parse_overrides(overrides), args.cache, backend)
+        run_ppo_jax(run, seed, parse_overrides(overrides), args.cache, backend)
     elif name == "brax":
-        run_brax(run, args.seed)
+        run_brax(run, seed)
     else:
-        run_sb3(run, args.seed)
-    print("RESULT " + json.dumps(run.result()), flush=True)
+        run_stable_baselines(run, seed, jax_version=name == "sbx")
+    print("RESULT " + json.dumps({**run.result(), "seed": seed}), flush=True)
+
+
+def missing(name: str) -> str | None:
+    """What to install for trainer ``name``, when a module it needs is not there."""
+    import importlib.util
+
+    modules, how = EXTRAS.get(name, ((), ""))
+    absent = [m for m in modules if importlib.util.find_spec(m) is None]
+    return f"needs {', '.join(absent)}: {how}" if absent else None
+
+
+def summary(rows: list[dict[str, Any]], budget_s: float) -> list[str]:
+    """Per trainer: seeds reaching the target, time to it (mean +- std), and the ratios
+    of its time and its training rate to ppo_jax's."""
+
+    def stats(name: str) -> dict[str, Any] | None:
+        runs = [r for r in rows if r["trainer"] == name and not r.get("error")]
+        if not runs:
+            return None
+        hits = [r["train_s_to_target"] for r in runs if r["reached"]]
+        rate = float(np.mean([r["env_steps_total"] / max(r["train_s_total"], 1e-9) for r in runs]))
+        return {"runs": len(runs), "hits": hits, "rate": rate}
+
+    ours = stats("ppo_jax")
+    lines = []
+    for name in dict.fromkeys(r["trainer"] for r in rows):
+        st = stats(name)
+        if st is None:
+            lines.append(f"{name:>12}  {next(r['error'] for r in rows if r['trainer'] == name)}")
+            continue
+        hits = st["hits"]
+        line = f"{name:>12}  {len(hits)}/{st['runs']} seeds reached the target"
+        if hits:
+            line += f" in {np.mean(hits) / 60:.2f} +- {np.std(hits) / 60:.2f} min"
+        line += f"; {st['rate']:,.0f} env steps/s of training"
+        if ours and name != "ppo_jax":
+            line += f"; rate {ours['rate'] / st['rate']:.1f}x below ppo_jax's"
+            if ours["hits"] and len(hits) == st["runs"]:
+                line += f", time to target {np.mean(hits) / np.mean(ours['hits']):.1f}x ppo_jax's"
+            elif ours["hits"]:
+                line += f", time to target > {budget_s / np.mean(ours['hits']):.1f}x ppo_jax's (budget ran out)"
+        lines.append(line)
+    return lines
 
 
 def fmt_row(r: dict[str, Any]) -> str:
@@ -369,11 +447,11 @@ def fmt_row(r: dict[str, Any]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", choices=sorted(TARGETS), default="halfcheetah")
-    parser.add_argument("--trainers", nargs="+", choices=TRAINERS, default=["ppo_jax", "ppo_jax_mjx", "sb3"])
+    parser.add_argument("--trainers", nargs="+", choices=TRAINERS, default=["ppo_jax", "sb3", "sbx"])
     parser.add_argument("--target", type=float, help="Gymnasium return to reach (default: the task's TARGETS)")
     parser.add_argument("--budget-min", type=float, default=20.0, help="training minutes per trainer at most")
     parser.add_argument("--episodes", type=int, default=5, help="Gymnasium episodes per score")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="each trainer trains once per seed")
     parser.add_argument("--json", help="write the results (a list, one object per trainer) here")
     parser.add_argument(
         "--cache",
@@ -401,22 +479,30 @@ def main() -> None:
 
     print(f"{platform.node()} ({os.cpu_count()} CPUs); target {args.target} on {env_id(args.env)}", flush=True)
     passed = ["--env", args.env, "--target", str(args.target), "--budget-min", str(args.budget_min)]
-    passed += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--ppo-jax", *args.ppo_jax]
+    passed += ["--episodes", str(args.episodes), "--ppo-jax", *args.ppo_jax]
     passed += ["--cache"] if args.cache else []
     rows: list[dict[str, Any]] = []
     for name in args.trainers:
-        proc = subprocess.run(
-            [sys.executable, __file__, *passed, "--child", name], stdout=subprocess.PIPE, text=True, check=False
-        )
-        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-        if proc.returncode or not lines:
-            rows.append({"trainer": name, "error": f"exit code {proc.returncode}"})
-        else:
-            rows.append(json.loads(lines[-1][len("RESULT ") :]))
-        print(fmt_row(rows[-1]), flush=True)
-        if args.json:
-            Path(args.json).write_text(json.dumps(rows, indent=2))
-    print("\n" + "\n".join(fmt_row(r) for r in rows))
+        if why := missing(name):
+            print(f"{name:>8}  skipped: {why}", flush=True)
+            rows.append({"trainer": name, "error": f"skipped: {why}"})
+            continue
+        for seed in args.seeds:
+            proc = subprocess.run(
+                [sys.executable, __file__, *passed, "--seeds", str(seed), "--child", name],
+                stdout=subprocess.PIPE,
+                text=True,
+                check=False,
+            )
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+            if proc.returncode or not lines:
+                rows.append({"trainer": name, "seed": seed, "error": f"exit code {proc.returncode}"})
+            else:
+                rows.append(json.loads(lines[-1][len("RESULT ") :]))
+            print(f"seed {seed}  " + fmt_row(rows[-1]), flush=True)
+            if args.json:
+                Path(args.json).write_text(json.dumps(rows, indent=2))
+    print("\n" + "\n".join(summary(rows, args.budget_min * 60)))
 
 
 if __name__ == "__main__":
