@@ -44,15 +44,18 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
         iterations_per_chunk=10,
         gamma=0.95,
     ),
-    # RL Zoo's HalfCheetah settings (one 512-step rollout per update) as 8 envs x 64 steps:
-    # 20 epochs of 64-sample minibatches, small steps, a narrow initial policy, 256x256 ReLU.
+    # RL Zoo's HalfCheetah settings (rewards normalised, gamma 0.98, lambda 0.92, clip 0.1, a
+    # narrow initial policy, 256x256 ReLU) on a wider layout: 64 envs x 64 steps per update and
+    # 10 epochs of 1024-sample minibatches at lr 3e-4, 40 Adam steps per 4096 env steps where
+    # RL Zoo's 8 x 64 makes 1280 of 64 samples. Twice the env steps to 5819, each 3-4x cheaper
+    # (docs/RESULTS.md, "Layouts with fewer updates per sample").
     "halfcheetah": dict(
-        total_timesteps=1_000_000,
-        num_envs=8,
+        total_timesteps=2_000_000,
+        num_envs=64,
         unroll_length=64,
-        num_minibatches=8,
-        update_epochs=20,
-        learning_rate=2.0633e-5,
+        num_minibatches=4,
+        update_epochs=10,
+        learning_rate=3e-4,
         ent_coef=0.000401762,
         clip_eps=0.1,
         gae_lambda=0.92,
@@ -64,7 +67,7 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
         activation="relu",
         init_log_std=-2.0,
         normalize_rewards=True,
-        iterations_per_chunk=50,
+        iterations_per_chunk=10,
         eval_every=5,
         num_eval_envs=16,
     ),

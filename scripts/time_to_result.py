@@ -46,7 +46,8 @@ Settings, each trainer's own recommended ones for the task:
 - ``sb3``: the RL Baselines3 Zoo hyperparameters for PPO on the task
   (:data:`SB3_ZOO`; one env, ``VecNormalize``; HumanoidStandup gets SB3's
   defaults with ``VecNormalize``, not the Zoo's 10M-step HumanoidStandup-v2
-  entry) on the native Gymnasium env, scored every 20,480 env steps.
+  entry) on the native Gymnasium env, scored every 20,480 env steps; torch on one
+  thread (~490 env steps/s here on HalfCheetah against ~430 on two).
 - ``sbx``: the same settings, environment and scoring on SBX's PPO (``sbx-rl``:
   flax networks and an optax Adam, one jitted minibatch update at a time).
 

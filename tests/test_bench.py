@@ -40,12 +40,12 @@ LAYOUT = dict(unroll_length=32, num_minibatches=8, update_epochs=4, policy_hidde
 
 
 def test_the_default_layout_is_the_throughput_layout_whatever_the_preset(bench):
-    """halfcheetah's preset (RL Zoo's 20 epochs, 256x256 ReLU, 8 envs x 64) differs from the
-    throughput layout in every one of these settings, and the default config has the layout's."""
+    """halfcheetah's preset (64 envs x 64, 10 epochs of 4 minibatches, 256x256 ReLU) differs
+    from the throughput layout in every one of these settings, and the default config has the
+    layout's."""
     preset = PRESETS["ppo"]["halfcheetah"]
     for name, value in LAYOUT.items():
-        if name != "num_minibatches":  # the preset happens to use 8 too
-            assert preset[name] != value, name
+        assert preset[name] != value, name
     assert preset["activation"] != "tanh"
     cfg, note = bench.make_config("halfcheetah", 1024, brax=False)
     assert note is None
