@@ -154,9 +154,11 @@ def test_a_kill_during_a_checkpoint_write_leaves_the_previous_one_loadable(tmp_p
     ck = Checkpointer(directory)
     try:
         assert ck.latest_step() == 1
+        assert ck.committed_latest() == 1  # the cut write's temporary directory does not count
         restored = ck.restore({"x": jax.ShapeDtypeStruct((10,), np.float64)})
         np.testing.assert_array_equal(restored["x"], np.arange(10.0))
         ck.save(2, {"x": np.full(10, 2.0)})  # the cut write does not block the next one
+        assert ck.committed_latest() == ck.latest_step() == 2
         again = ck.restore({"x": jax.ShapeDtypeStruct((10,), np.float64)})
         np.testing.assert_array_equal(again["x"], np.full(10, 2.0))
     finally:

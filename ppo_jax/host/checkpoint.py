@@ -51,6 +51,13 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def committed_latest(self) -> int | None:
+        """The newest checkpoint whose write was committed, read from the directory (orbax gives
+        a step's directory its bare number only on commit), not from this manager's record:
+        when a collective fails in the middle of a multi-process save, the two can differ."""
+        steps = [int(p.name) for p in self.directory.iterdir() if p.name.isdigit()] if self.directory.is_dir() else []
+        return max(steps, default=None)
+
     def save(self, step: int, state: Any, metadata: dict[str, Any] | None = None) -> None:
         """Writes ``state`` (and the JSON-able ``metadata``) as checkpoint ``step``."""
         self._manager.save(step, args=ocp.args.StandardSave(_payload(state)), force=True, custom_metadata=metadata)

@@ -403,9 +403,11 @@ def train(
 
 def _process_lost(err: BaseException, saves: _Saves, where: Path | None) -> distributed.ProcessLost:
     ckpt = saves.checkpointers[0]
+    # What is on disk, not what this process last saved: the peer may have died inside a save.
+    last = ckpt.committed_latest() if ckpt is not None else None
     kept = (
-        f"the last checkpoint (iteration {saves.last[0]}) in {ckpt.directory} is intact; continue with --resume {where}"
-        if ckpt is not None and saves.last[0] >= 0
+        f"the last checkpoint (iteration {last}) in {ckpt.directory} is intact; continue with --resume {where}"
+        if ckpt is not None and last is not None
         else "nothing was saved"
     )
     return distributed.ProcessLost(
