@@ -71,6 +71,9 @@ LAYOUT = dict(
     output_dir=None,
     progress=False,
 )
+#: Adam steps and env steps per update of the layout.
+STEPS = LAYOUT["update_epochs"] * LAYOUT["num_minibatches"]
+BATCH = LAYOUT["num_envs"] * LAYOUT["unroll_length"]
 
 
 def flops_per_sample() -> float:
@@ -117,7 +120,7 @@ def _init(key, sizes):
     ]
 
 
-def bare(minibatch: int, steps: int = 160) -> tuple[callable, tuple, int]:
+def bare(minibatch: int, steps: int = STEPS) -> tuple[callable, tuple, int]:
     """The same loss and optax optimiser, written plainly, over pre-laid minibatches."""
     params = {
         "pi": _init(jax.random.PRNGKey(0), [OBS, HIDDEN, HIDDEN, ACT]),
@@ -145,7 +148,7 @@ def bare(minibatch: int, steps: int = 160) -> tuple[callable, tuple, int]:
     return fn, (params, opt.init(params), mbs), steps
 
 
-def dots(minibatch: int = 64, steps: int = 160) -> tuple[callable, tuple, int]:
+def dots(minibatch: int = 64, steps: int = STEPS) -> tuple[callable, tuple, int]:
     """The 16 matrix products of one step at its shapes, nothing else (see the docstring)."""
     shapes = [(OBS, HIDDEN), (HIDDEN, HIDDEN), (HIDDEN, ACT), (OBS, HIDDEN), (HIDDEN, HIDDEN), (HIDDEN, 1)]
     weights = [jax.random.normal(jax.random.PRNGKey(i), s) / np.sqrt(s[0]) for i, s in enumerate(shapes)]
@@ -169,8 +172,8 @@ def dots(minibatch: int = 64, steps: int = 160) -> tuple[callable, tuple, int]:
     return fn, (weights, xs), steps
 
 
-def chunk() -> tuple[callable, tuple, int, float]:
-    """The pinned layout's compiled chunk; (fn, args, env steps per call, update share helper)."""
+def chunk() -> tuple[callable, tuple, int]:
+    """The pinned layout's compiled chunk; (fn, args, env steps per call)."""
     cfg = ppo_jax.TrainConfig(**LAYOUT)
     trainer = ppo_jax.make_train(cfg)
     state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
@@ -178,7 +181,7 @@ def chunk() -> tuple[callable, tuple, int, float]:
     holder = [state]
 
     def run():
-        holder[0], metrics = compiled(holder[0])
+        holder[0], _ = compiled(holder[0])
         return holder[0].params
 
     return run, (), cfg.batch_size * cfg.iterations_per_chunk
@@ -237,7 +240,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--profile", action="store_true")
-    ap.add_argument("--flags", nargs="*", default=[], help="XLA flag sets to rerun ours/bare under")
+    ap.add_argument("--flags", nargs="*", default=[], help="XLA flag sets to rerun ours, bare and dots under")
     ap.add_argument("--json", default=None)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -260,7 +263,7 @@ def main() -> None:
         "us_per_sample": {k: v * 1e6 for k, v in per_sample.items()},
         "gflops": {k: fps / v / 1e9 for k, v in per_sample.items()},
         "chunk_env_steps_per_s": 1.0 / per_env_step,
-        "update_share_of_chunk": per_step["ours"] * 160 / (per_env_step * 512),
+        "update_share_of_chunk": per_step["ours"] * STEPS / (per_env_step * BATCH),
     }
     print(f"one 64-sample Adam step, {args.rounds} rounds, best of each ({result['machine']}):")
     for k, v in result["us_per_adam_step_64"].items():
@@ -271,8 +274,8 @@ def main() -> None:
     print(
         f"chunk (rollout + GAE + update, native): {result['chunk_env_steps_per_s']:.0f} env steps/s; "
         f"update share {result['update_share_of_chunk']:.2f}; "
-        f"the update alone would allow {512 / (per_step['ours'] * 160):.0f}, the dots alone "
-        f"{512 / (per_step['dots'] * 160):.0f}"
+        f"the update alone would allow {BATCH / (per_step['ours'] * STEPS):.0f}, the dots alone "
+        f"{BATCH / (per_step['dots'] * STEPS):.0f}"
     )
     if args.profile:
         if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):

@@ -15,7 +15,6 @@ is shared by its K vmapped runs, so wall time to a score is measured on one run
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -23,32 +22,33 @@ from typing import Any
 
 import numpy as np
 
+from ppo_jax.config import TrainConfig
+from ppo_jax.host.logs import evals_from_metrics, read_metrics
+from ppo_jax.host.sweep import read_spec
 from ppo_jax.presets import PUBLISHED
 
 
 def evaluations(run_dir: Path) -> list[tuple[int, float]]:
     """``(env steps, eval/return)`` of each evaluation row of a run."""
-    with open(run_dir / "metrics.csv") as f:
-        return [
-            (int(float(r["env_steps"])), float(r["eval/return"])) for r in csv.DictReader(f) if r.get("eval/return")
-        ]
-
-
-def setting_of(config: dict[str, Any], swept: list[str]) -> str:
-    return ", ".join(f"{n}={config[n]}" for n in swept) or "(one setting)"
+    evals = evals_from_metrics(read_metrics(run_dir))
+    return [(int(s), float(r)) for s, r in zip(evals["env_steps"], evals["return"], strict=True)]
 
 
 def summarise(sweep_dir: Path, target: float | None) -> list[dict[str, Any]]:
-    spec = json.loads((sweep_dir / "sweep.json").read_text())
-    swept = sorted(spec.get("values", {}))
-    groups: dict[str, list[tuple[dict[str, Any], list[tuple[int, float]]]]] = defaultdict(list)
-    for run in sorted(p for p in sweep_dir.iterdir() if (p / "metrics.csv").exists()):
-        config = json.loads((run / "config.json").read_text())
-        groups[setting_of(config, swept)].append((config, evaluations(run)))
+    spec = read_spec(sweep_dir)
+    swept = sorted(spec["values"])
+    groups: dict[str, list[tuple[TrainConfig, list[tuple[int, float]]]]] = defaultdict(list)
+    for name in spec["runs"]:
+        run = sweep_dir / name
+        if not (run / "metrics.csv").exists():
+            continue  # a run that has not logged yet (a sweep still starting)
+        config = TrainConfig.load(run / "config.json")
+        setting = ", ".join(f"{n}={getattr(config, n)}" for n in swept) or "(one setting)"
+        groups[setting].append((config, evaluations(run)))
     rows = []
     for setting, runs in groups.items():
         config = runs[0][0]
-        goal = PUBLISHED[config["env"]][0][0] if target is None else target
+        goal = PUBLISHED[config.env][0][0] if target is None else target
         hits = [next((s for s, r in evs if r >= goal), None) for _, evs in runs]
         reached = [h for h in hits if h is not None]
         last = [evs[-1][1] for _, evs in runs]

@@ -336,7 +336,7 @@ def summary(rows: list[dict[str, Any]], budget_s: float) -> list[str]:
             line += f"; rate {ours['rate'] / st['rate']:.1f}x below ppo_jax's"
             if ours["hits"] and len(hits) == st["runs"]:
                 line += f", time to target {np.mean(hits) / np.mean(ours['hits']):.1f}x ppo_jax's"
-            elif ours["hits"]:
+            elif ours["hits"] and not hits:
                 line += f", time to target > {budget_s / np.mean(ours['hits']):.1f}x ppo_jax's (budget ran out)"
         lines.append(line)
     return lines
