@@ -176,9 +176,10 @@ class MujocoEnv(Env):
         thread is running a device's program and waits the same way (one PJRT thread
         per device, ``PJRT_NPROC=1``), the process hangs. Measured on two host devices:
         HalfCheetah (nv 9) ran with 512 per call and hung with 1024; Humanoid (nv 23)
-        ran with 32 and hung with 256.
+        ran with 32 and hung with 256. ``None`` too where JAX runs on an accelerator (the
+        limit is XLA:CPU's; a GPU steps the whole batch in one vmap, as it should).
         """
-        if self.backend != "mjx":
+        if self.backend != "mjx" or jax.default_backend() != "cpu":
             return None
         nv = int(self.mj_model.nv)
         return max(1, min(1024, 400_000 // nv**3))

@@ -1,7 +1,13 @@
-"""Every preset in one place: the settings :func:`preset` gives per algorithm and
-task (``python -m ppo_jax.train --env E --algo A``), the comparison's Stable-Baselines3
-settings (:data:`SB3_SETTINGS`) and the published scores they are measured against
-(:data:`PUBLISHED`)."""
+"""Every preset in one place: the settings :func:`preset` gives per algorithm, task and
+layout (``python -m ppo_jax.train --env E --algo A --preset L``), the comparison's
+Stable-Baselines3 settings (:data:`SB3_SETTINGS`) and the published scores they are
+measured against (:data:`PUBLISHED`).
+
+A preset comes in two layouts (:data:`LAYOUTS`): ``cpu`` (:data:`PRESETS`), the one that
+reaches the published score soonest in wall time on a CPU's native backend (8-256 envs,
+many small updates per sample), and ``parallel`` (:data:`PARALLEL_PRESETS`, PPO), thousands
+of environments per update, the layout of an accelerator. :func:`choose_layout` is how
+``--preset auto`` picks between them."""
 
 from __future__ import annotations
 
@@ -107,6 +113,69 @@ _SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
 #: What a task needs whatever the algorithm (HumanoidStandup's returns are ~1e5 per episode).
 TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
 
+#: PPO on thousands of envs (``--preset parallel``), the width an accelerator wants; the
+#: update shaped for it (large minibatches, few epochs). Measured on the CPU's native
+#: backend, whose physics MJX follows (docs/RESULTS.md, "The parallel presets").
+_PPO_PARALLEL: dict[str, dict[str, Any]] = {
+    "reacher": dict(
+        total_timesteps=4_000_000,
+        num_envs=2048,
+        unroll_length=10,
+        num_minibatches=8,
+        update_epochs=10,
+        learning_rate=1e-3,
+        gamma=0.95,
+        iterations_per_chunk=5,
+        eval_every=2,
+        num_eval_envs=32,
+    ),
+    "halfcheetah": dict(
+        _PPO_PRESETS["halfcheetah"],
+        total_timesteps=8_000_000,
+        num_envs=2048,
+        unroll_length=16,
+        num_minibatches=16,
+        update_epochs=8,
+        learning_rate=3e-4,
+        iterations_per_chunk=5,
+        eval_every=3,
+    ),
+    "hopper": dict(
+        _PPO_PRESETS["hopper"],
+        total_timesteps=6_000_000,
+        num_envs=2048,
+        unroll_length=16,
+        num_minibatches=32,
+        update_epochs=10,
+        normalize_rewards=True,
+        iterations_per_chunk=5,
+        eval_every=3,
+    ),
+    "humanoid": dict(
+        _SMALL_BATCH,
+        total_timesteps=50_000_000,
+        num_envs=2048,
+        unroll_length=16,
+        num_minibatches=16,
+        update_epochs=8,
+        iterations_per_chunk=5,
+        eval_every=3,
+    ),
+    "humanoidstandup": dict(
+        _SMALL_BATCH,
+        total_timesteps=20_000_000,
+        num_envs=2048,
+        unroll_length=16,
+        num_minibatches=16,
+        update_epochs=8,
+        iterations_per_chunk=5,
+        eval_every=3,
+        **TASK_EXTRAS["humanoidstandup"],
+    ),
+}
+#: The parallel layout's settings per algorithm and task: ``PARALLEL_PRESETS[algo][env]``.
+PARALLEL_PRESETS: dict[str, dict[str, dict[str, Any]]] = {"ppo": _PPO_PARALLEL}
+
 #: Settings per algorithm and task: ``PRESETS[algo][env]`` (see :func:`preset`).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "ppo": _PPO_PRESETS,
@@ -155,10 +224,39 @@ PUBLISHED: dict[str, list[tuple[float, str]]] = {
 }
 
 
-def preset(env: str, algo: str = "ppo", **overrides: Any) -> TrainConfig:
-    """The preset config of ``algo`` on task ``env`` with ``overrides`` applied.
+#: The layouts a preset comes in (``--preset``; ``auto`` is :func:`choose_layout`'s pick).
+LAYOUTS = ("cpu", "parallel")
+LAYOUT_CHOICES = ("auto", *LAYOUTS)
 
-    A task without a preset gets the algorithm's defaults; an unknown algorithm is
-    refused by the config's validation.
+
+def choose_layout(env: str, algo: str, platform: str, backend: str = "auto") -> tuple[str, str]:
+    """``(layout, why)`` of ``--preset auto`` for ``algo`` on ``env`` where JAX's default
+    platform is ``platform`` (``jax.default_backend()``) and physics ``backend`` is asked
+    for: ``parallel`` on an accelerator with MJX (thousands of envs per update is what it
+    runs well), ``cpu`` otherwise (a CPU, the native backend, or no parallel preset)."""
+    if env not in PARALLEL_PRESETS.get(algo, {}):
+        return "cpu", f"{algo} has no parallel preset for {env}"
+    if platform == "cpu":
+        return "cpu", "JAX sees only a CPU, where the few-env native layout reaches the score soonest"
+    if backend == "native":
+        return "cpu", f"--backend native steps the envs on the CPU, not on {platform}"
+    return "parallel", f"JAX runs on {platform}: {PARALLEL_PRESETS[algo][env]['num_envs']} MJX envs per update"
+
+
+def preset(env: str, algo: str = "ppo", layout: str = "cpu", **overrides: Any) -> TrainConfig:
+    """The preset config of ``algo`` on task ``env`` in ``layout`` (:data:`LAYOUTS`) with
+    ``overrides`` applied.
+
+    A task without a ``cpu`` preset gets the algorithm's defaults; ``parallel`` where
+    there is none, an unknown layout and an unknown algorithm are refused (``ValueError``).
     """
-    return TrainConfig(env=env, algo=algo, **{**PRESETS.get(algo, {}).get(env, {}), **overrides})
+    if layout == "parallel":
+        if env not in PARALLEL_PRESETS.get(algo, {}):
+            have = ", ".join(f"{a} on {e}" for a, t in PARALLEL_PRESETS.items() for e in t)
+            raise ValueError(f"no parallel preset for {algo} on {env} (there are: {have}); use --preset cpu")
+        settings = PARALLEL_PRESETS[algo][env]
+    elif layout == "cpu":
+        settings = PRESETS.get(algo, {}).get(env, {})
+    else:
+        raise ValueError(f"unknown preset layout {layout!r}; use one of {', '.join(LAYOUT_CHOICES)}")
+    return TrainConfig(env=env, algo=algo, **{**settings, **overrides})

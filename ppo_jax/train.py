@@ -1,8 +1,11 @@
 """Command line: ``python -m ppo_jax.train [--env NAME] [--FLAG VALUE ...] [--FLAG | --no-FLAG ...]``.
 
 Defaults come from the preset of the algorithm (``--algo``, default ppo) on the
-task (``ppo_jax.presets.PRESETS``), or, with
-``--resume RUN_DIR``, from that run's saved ``config.json``; flags override
+task (``ppo_jax.presets``) in the layout ``--preset`` names: ``cpu`` (few envs, many
+small updates: the soonest to the score on a CPU), ``parallel`` (thousands of envs per
+update: an accelerator's layout) or ``auto`` (the default: ``parallel`` where JAX runs
+on an accelerator with MJX, ``cpu`` otherwise; the run says which and why). With
+``--resume RUN_DIR`` they come from that run's saved ``config.json``; flags override
 them. Run with ``--help`` for every flag.
 """
 
@@ -10,21 +13,39 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import BOOL_HELP, bool_flags, enable_compilation_cache, flag_value, make_callable
 
 
-def parse(argv: Sequence[str]):
-    """Builds the :class:`TrainConfig` the command line asks for (raises ``ValueError``)."""
+def parse(argv: Sequence[str], log: Callable[[str], None] = print):
+    """Builds the :class:`TrainConfig` the command line asks for (raises ``ValueError``);
+    ``log`` gets the preset ``--preset auto`` chose and why."""
     import tyro
 
     from ppo_jax.config import TrainConfig, deferred_validation
-    from ppo_jax.presets import preset
+    from ppo_jax.presets import LAYOUT_CHOICES, preset
 
+    argv, layout = _preset_flag(argv)
     resume = flag_value(argv, "--resume")
+    if resume and layout is not None:
+        raise ValueError(f"--preset {layout} with --resume: a resumed run keeps its saved settings; drop --preset")
+    layout = layout or "auto"
+    if layout not in LAYOUT_CHOICES:
+        raise ValueError(f"--preset {layout}: unknown; use one of {', '.join(LAYOUT_CHOICES)}")
+
+    def command_line(base: TrainConfig) -> TrainConfig:
+        with deferred_validation():
+            return tyro.cli(
+                TrainConfig,
+                default=base,
+                args=bool_flags(TrainConfig, argv),
+                description=f"{__doc__}\n{BOOL_HELP}",
+                config=(tyro.conf.FlagConversionOff,),
+            )
+
     if resume:
         cfg_path = Path(resume) / "config.json"
         if not cfg_path.exists():
@@ -38,17 +59,43 @@ def parse(argv: Sequence[str]):
                 raise ValueError(
                     f"{flag} {given} differs from the resumed run's {flag[2:]} {saved!r}; drop {flag} to continue it"
                 )
-    else:
-        base = preset(flag_value(argv, "--env") or TrainConfig.env, algo=flag_value(argv, "--algo") or TrainConfig.algo)
-    with deferred_validation():
-        cfg = tyro.cli(
-            TrainConfig,
-            default=base,
-            args=bool_flags(TrainConfig, argv),
-            description=f"{__doc__}\n{BOOL_HELP}",
-            config=(tyro.conf.FlagConversionOff,),
-        )
-    return cfg.replace()  # validates
+        return command_line(base).replace()  # validates
+    env, algo = flag_value(argv, "--env") or TrainConfig.env, flag_value(argv, "--algo") or TrainConfig.algo
+    if layout == "auto":
+        layout, why, primary = _auto_layout(command_line(preset(env, algo)))
+        if primary:
+            log(f"preset: {layout} ({why}; --preset cpu or parallel chooses)")
+    return command_line(preset(env, algo, layout)).replace()  # validates
+
+
+def _preset_flag(argv: Sequence[str]) -> tuple[list[str], str | None]:
+    """``argv`` without ``--preset L`` (or ``--preset=L``), and ``L`` (``None`` if absent)."""
+    rest, layout = [], None
+    it = iter(argv)
+    for arg in it:
+        if arg == "--preset":
+            layout = next(it, "")
+        elif arg.startswith("--preset="):
+            layout = arg.split("=", 1)[1]
+        else:
+            rest.append(arg)
+    return rest, layout
+
+
+def _auto_layout(cfg) -> tuple[str, str, bool]:
+    """``--preset auto``'s pick for ``cfg`` (:func:`ppo_jax.presets.choose_layout`), and
+    whether this is the process that says so. Asks JAX for its platform only where there is
+    a choice, and joins a multi-process launch first (``jax.distributed`` must start before
+    JAX's backends)."""
+    from ppo_jax.host import distributed
+    from ppo_jax.presets import PARALLEL_PRESETS, choose_layout
+
+    if cfg.env not in PARALLEL_PRESETS.get(cfg.algo, {}):  # no choice: JAX stays unstarted
+        return (*choose_layout(cfg.env, cfg.algo, "cpu"), cfg.process_id in (None, 0))
+    import jax
+
+    distributed.initialize(cfg)
+    return (*choose_layout(cfg.env, cfg.algo, jax.default_backend(), cfg.backend), distributed.is_primary())
 
 
 def main(argv: Sequence[str] | None = None) -> int:

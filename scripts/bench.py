@@ -1,7 +1,8 @@
 """Env-step throughput of one task, from the bare batched step to a whole PPO trainer, ours and Brax's.
 
     python scripts/bench.py --env halfcheetah --num-envs 256 1024 4096 [--backend mjx native] [--json PATH]
-        [--iterations N] [--iterations-per-chunk K] [--layout throughput|preset] [--no-brax]
+        [--iterations N] [--iterations-per-chunk K] [--layout throughput|preset|parallel] [--no-brax]
+    python scripts/bench.py --env humanoid --memory --layout parallel --num-envs 4096 8192 16384 32768 65536
 
 Everything runs in one process. Every row trains one fixed, named layout, whatever
 the task's preset says, so that a row measures one thing and stays comparable when a
@@ -11,7 +12,9 @@ minibatches, 64x64 tanh networks, observation normalisation, 10 iterations per c
 For each ``--num-envs`` value n the config is ``TrainConfig(env=env, num_envs=n,
 **THROUGHPUT)`` (no logging, no run directory); ``--layout preset`` takes
 ``ppo_jax.preset(env, num_envs=n)`` instead, the task's training preset, whose work
-per iteration is whatever that preset asks for. ``--iterations-per-chunk K`` sets
+per iteration is whatever that preset asks for, and ``--layout parallel``
+``ppo_jax.preset(env, layout="parallel", num_envs=n)``, its thousands-of-envs preset.
+``--iterations-per-chunk K`` sets
 ``iterations_per_chunk=K``: the timed unit, not the per-iteration work.
 ``num_minibatches`` is lowered to a divisor of the per-device env count only where
 Brax's PPO needs it (Brax splits each device's envs into minibatches; a note is
@@ -24,6 +27,14 @@ devices (``trainer.devices``: ppo_jax exposes one XLA:CPU host device per
 core). With several devices, our measurements run inside ``jax.shard_map``
 over a one-axis mesh, each device stepping ``num_envs / num_devices`` envs;
 Brax ``pmap``-s over the same number of local devices.
+
+``--memory`` measures what an accelerator must hold instead of throughput: per row the
+trainer's chunk is compiled for one device, its envs in one ``jax.vmap`` as on a GPU
+(XLA:CPU would group them, ``max_vmap``), for an abstract state, so nothing is allocated
+and 65536 MJX humanoids compile on a laptop; ``state_mb``, ``temp_mb``, ``total_mb`` and
+``kb_per_env`` are XLA's buffer assignment of that program (``bench_phases.measure_memory``)
+and ``trainer_compile_s`` its build+trace+lower+compile time. XLA:GPU fuses differently, so
+a GPU's figure differs somewhat; the scaling with the env count is the program's.
 
 Columns (rates are env steps per second of wall time, i.e. ``frame_skip``
 physics steps each; "steady state" means after compiling and one warm-up call):
@@ -103,15 +114,11 @@ state, where ours draws new reset states once per rollout for the envs that used
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import importlib.util
 import json
-import math
-import os
-import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -128,12 +135,14 @@ from ppo_jax.core.trainer import make_train, resolve_devices
 sys.path.insert(0, str(Path(__file__).parent))  # the modules beside this script, also when it is imported by path
 from bench_phases import (  # noqa: E402
     Row,
+    measure_memory,
     measure_native_raw,
     measure_raw,
     measure_rollout,
     measure_trainer,
     peak_rss_mb,
 )
+from bench_table import header, table  # noqa: E402
 from brax_adapter import brax_stalls, measure_brax  # noqa: E402
 
 #: The ``throughput`` layout: the training settings of every row unless ``--layout preset``,
@@ -172,7 +181,7 @@ THROUGHPUT: dict[str, Any] = dict(
 )
 
 #: ``--layout`` names: a fixed layout's settings, or ``None`` for the task's preset.
-LAYOUTS: dict[str, dict[str, Any] | None] = {"throughput": THROUGHPUT, "preset": None}
+LAYOUTS: dict[str, dict[str, Any] | None] = {"throughput": THROUGHPUT, "preset": None, "parallel": None}
 
 # ---------------------------------------------------------------------------- helpers
 
@@ -204,7 +213,10 @@ def make_config(
         raise ValueError(f"unknown layout {layout!r}; known: {sorted(LAYOUTS)}")
     common = dict(num_envs=num_envs, output_dir=None, progress=False, num_devices=num_devices, backend=backend)
     settings = LAYOUTS[layout]
-    cfg = ppo_jax.preset(env, **common) if settings is None else TrainConfig(env=env, **common, **settings)
+    if settings is None:
+        cfg = ppo_jax.preset(env, layout="parallel" if layout == "parallel" else "cpu", **common)
+    else:
+        cfg = TrainConfig(env=env, **common, **settings)
     if iterations_per_chunk:
         cfg = cfg.replace(iterations_per_chunk=iterations_per_chunk)
     per_device = num_envs // len(resolve_devices(cfg))
@@ -257,10 +269,13 @@ def measure(
     num_devices: int | None = None,
     backend: str = "mjx",
     layout: str = "throughput",
+    memory: bool = False,
 ) -> Row:
-    """Every measurement of one backend and env count; raises on failure."""
+    """Every measurement of one backend and env count (``memory``: only
+    :func:`bench_phases.measure_memory`, on one device); raises on failure."""
     native = backend == "native"
-    brax = brax and not native
+    brax = brax and not native and not memory
+    num_devices = 1 if memory else num_devices
     cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
     if note:
         print(f"[{env} {num_envs}] {note}", flush=True)
@@ -268,7 +283,7 @@ def measure(
     print(f"[{env} {num_envs}] {describe_layout(layout, settings)}", flush=True)
     task = envs.make(cfg.env, backend=backend, **cfg.env_kwargs)
     t0 = time.perf_counter()
-    trainer = make_train(cfg, task)
+    trainer = make_train(cfg, task, max_vmap=num_envs if memory else None)
     build_s = time.perf_counter() - t0
     n_dev = len(trainer.devices)
     key = jax.random.PRNGKey(cfg.seed)
@@ -294,13 +309,15 @@ def measure(
     ]
     if native:
         phases.insert(1, ("raw_jit", lambda: as_raw_jit(measure_raw(trainer, task, key, calls))))
+    if memory:
+        phases = [("memory", lambda: measure_memory(trainer, build_s))]
     stall = brax_stalls(task, num_envs // n_dev) if brax else None
     if brax and not stall:
         phases.append(
             ("brax", lambda: {**measure_brax(cfg, task, n_dev, iterations), "peak_rss_mb_after_brax": peak_rss_mb()})
         )
     else:
-        skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax"
+        skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax or --memory"
         row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=skipped)
         if stall:
             print(f"[{env} {num_envs}] Brax skipped: {stall}", flush=True)
@@ -308,6 +325,8 @@ def measure(
         print(f"[{env} {num_envs}] {name} ...", flush=True)
         row.update(run())
     row["peak_rss_mb"] = peak_rss_mb()
+    if memory:
+        return row
     row["trainer_over_raw"] = row["trainer_steps_per_s"] / row["raw_steps_per_s"]
     mjx_row = next((r for r in _ROWS if r["backend"] == "mjx" and r["num_envs"] == num_envs and r["env"] == env), None)
     if native and mjx_row:
@@ -315,56 +334,6 @@ def measure(
     brax_rate = row["brax_steps_per_s"]
     row["trainer_over_brax"] = row["trainer_steps_per_s"] / brax_rate if brax_rate else None
     return row
-
-
-def header() -> str:
-    """Machine, library versions and devices."""
-    try:
-        brax_version = importlib.metadata.version("brax")
-    except importlib.metadata.PackageNotFoundError:
-        brax_version = "not installed"
-    devices = jax.devices()
-    return (
-        f"{platform.node()} ({os.cpu_count()} CPUs), jax {jax.__version__}, brax {brax_version}, "
-        f"{len(devices)} {devices[0].platform} devices {[str(d) for d in devices]}"
-    )
-
-
-COLUMNS: tuple[tuple[str, str, str], ...] = (
-    # (key, title, format)
-    ("backend", "backend", "s"),
-    ("layout", "layout", "s"),
-    ("num_envs", "envs", "d"),
-    ("num_devices", "dev", "d"),
-    ("solver", "solver", "s"),
-    ("raw_steps_per_s", "raw/s", ",.0f"),
-    ("raw_jit_steps_per_s", "raw jit/s", ",.0f"),
-    ("rollout_steps_per_s", "rollout/s", ",.0f"),
-    ("trainer_steps_per_s", "trainer/s", ",.0f"),
-    ("brax_steps_per_s", "brax/s", ",.0f"),
-    ("trainer_over_raw", "tr/raw", ".2f"),
-    ("trainer_over_brax", "tr/brax", ".2f"),
-    ("native_over_mjx_trainer", "nat/mjx", ".2f"),
-    ("raw_compile_s", "raw c.s", ".1f"),
-    ("trainer_compile_s", "tr c.s", ".1f"),
-    ("brax_compile_s", "brax c.s", ".1f"),
-    ("cpu_over_wall", "cpu/wall", ".2f"),
-    ("peak_rss_mb", "peak MB", ",.0f"),
-)
-
-
-def cell(value: Any, fmt: str) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return format(value, fmt)
-
-
-def table(rows: Sequence[Row]) -> str:
-    """One line per env count; missing values as ``-``."""
-    cells = [[title for _, title, _ in COLUMNS]] + [[cell(r.get(k), f) for k, _, f in COLUMNS] for r in rows]
-    widths = [max(len(line[i]) for line in cells) for i in range(len(COLUMNS))]
-    lines = ["  ".join(c.rjust(w) for c, w in zip(line, widths, strict=True)) for line in cells]
-    return "\n".join(lines)
 
 
 def main() -> None:
@@ -388,7 +357,7 @@ def main() -> None:
         choices=sorted(LAYOUTS),
         help="the training settings of every row: 'throughput' (the fixed layout the tables of "
         "docs/BENCHMARKS.md were measured on: unroll 32, 4 epochs x 8 minibatches, 64x64 tanh) or 'preset' "
-        "(the task's training preset, whose work per iteration is that preset's)",
+        "(the task's CPU preset, whose work per iteration is that preset's) or 'parallel' (its thousands-of-envs preset)",
     )
     parser.add_argument("--num-devices", type=int, help="devices to split the batch over (default: the trainer's)")
     parser.add_argument(
@@ -396,6 +365,7 @@ def main() -> None:
     )
     parser.add_argument("--json", help="write the rows (a list, one object per env count) here")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
+    parser.add_argument("--memory", action="store_true", help="compile only: device memory and compile time per row")
     args = parser.parse_args()
     if args.iterations < 1:
         parser.error("--iterations must be >= 1")
@@ -416,13 +386,15 @@ def main() -> None:
                     args.num_devices,
                     backend,
                     args.layout,
+                    args.memory,
                 )
             )
         print(json.dumps(rows[-1]), flush=True)  # each row as soon as it is measured
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=2)
-    print(f"\n{args.env}: env steps/s; peak MB is the process peak RSS so far (it only grows across rows)")
+    what = "device memory of one chunk (XLA's buffer assignment)" if args.memory else "env steps/s"
+    print(f"\n{args.env}: {what}; peak MB is the process peak RSS so far (it only grows across rows)")
     layouts = {describe_layout(r["layout"], r["layout_settings"]): None for r in rows}  # in order, once each
     print("\n".join(layouts) + ("" if len(layouts) == 1 else " (rows differ: see their layout_settings)"))
     print(table(rows))

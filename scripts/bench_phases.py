@@ -195,3 +195,28 @@ def measure_trainer(trainer: Trainer, key: jax.Array, chunks: int, build_s: floa
         "cpu_over_wall": cpu / wall,
         "peak_rss_mb_after_trainer": peak_rss_mb(),
     }
+
+
+def measure_memory(trainer: Trainer, build_s: float) -> Row:
+    """Compile the chunk for an abstract state (nothing is allocated or run) and read XLA's
+    buffer assignment (``Compiled.memory_analysis()``): ``state_mb`` is the train state the
+    device holds between calls (MJX data, parameters, optimiser: the bytes of its leaves),
+    ``temp_mb`` the chunk's temporaries (the rollout's transitions, activations, gradients,
+    the solver's work), ``total_mb`` their sum plus the outputs not written over the donated
+    state, and ``kb_per_env`` that total per environment."""
+    state = trainer.state_shape
+    t0 = time.perf_counter()
+    compiled = trainer.trace_chunk(state).lower().compile()
+    compile_s = time.perf_counter() - t0
+    m = compiled.memory_analysis()
+    state_bytes = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree.leaves(state))
+    total = state_bytes + m.temp_size_in_bytes + max(0, m.output_size_in_bytes - m.alias_size_in_bytes)
+    mib = 2.0**20
+    return {
+        "trainer_compile_s": build_s + compile_s,
+        "state_mb": state_bytes / mib,
+        "temp_mb": m.temp_size_in_bytes / mib,
+        "total_mb": total / mib,
+        "kb_per_env": total / 1024 / trainer.config.num_envs,
+        "peak_rss_mb_after_memory": peak_rss_mb(),
+    }

@@ -1,7 +1,8 @@
-"""scripts/bench.py measures a fixed, named layout, not whatever the task's preset is.
+"""scripts/bench.py measures a fixed, named layout, not whatever the task's preset is, and
+``--memory`` reads a compiled program's buffers.
 
-Imports the script as a module and builds configs only: nothing here runs a benchmark or
-compiles a program.
+Imports the script as a module and builds configs; only the memory test compiles (tiny
+pointmass programs), and nothing here runs a benchmark.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+import ppo_jax
 from ppo_jax.presets import PRESETS
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
@@ -85,3 +87,29 @@ def test_the_native_raw_jit_keys_are_named_after_the_phase(bench):
         "raw_jit_compile_s": 2.0,
         "peak_rss_mb_after_raw_jit": 3.0,
     }
+
+
+def test_layout_parallel_gives_the_parallel_preset(bench):
+    cfg, _ = bench.make_config("hopper", 4096, brax=False, layout="parallel")
+    want = ppo_jax.preset("hopper", layout="parallel", num_envs=4096, output_dir=None, progress=False, backend="mjx")
+    assert cfg == want
+
+
+def test_memory_holds_the_rollout_and_grows_linearly_with_the_envs(bench):
+    """``--memory``: the temporaries hold at least the rollout's observations (unroll x envs x
+    observation floats, counted here by hand), the total holds the state, and the per-env part
+    of the total is the same from 64 to 128 to 256 envs: XLA's buffer assignment of one
+    program per width, compiled and never run."""
+    import envs
+    from ppo_jax.core.trainer import make_train
+
+    rows = {}
+    for n in (64, 128, 256):
+        cfg = ppo_jax.TrainConfig(env="pointmass", num_envs=n, unroll_length=8, num_minibatches=4, output_dir=None)
+        trainer = make_train(cfg)
+        rows[n] = row = bench.measure_memory(trainer, build_s=0.0)
+        observations = cfg.unroll_length * n * envs.make("pointmass").observation_size * 4
+        assert row["temp_mb"] * 2**20 >= observations and row["total_mb"] > row["state_mb"] + row["temp_mb"] * 0.99
+        assert row["trainer_compile_s"] > 0 and row["kb_per_env"] == row["total_mb"] * 1024 / n
+    per_env = [(rows[b]["total_mb"] - rows[a]["total_mb"]) / (b - a) for a, b in ((64, 128), (128, 256))]
+    assert per_env[0] > 0 and abs(per_env[1] - per_env[0]) <= 0.05 * per_env[0], per_env

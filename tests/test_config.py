@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from ppo_jax import PRESETS, TrainConfig, preset
+from ppo_jax.presets import PARALLEL_PRESETS, choose_layout
 
 
 def test_indivisible_batch_names_fields_and_a_fix():
@@ -54,6 +55,55 @@ def test_every_preset_is_valid():
         for name in tasks:
             cfg = preset(name, algo=algo)
             assert cfg.env == name and cfg.algo == algo and cfg.batch_size % (cfg.num_minibatches or 1) == 0
+    for algo, tasks in PARALLEL_PRESETS.items():
+        for name in tasks:
+            cfg = preset(name, algo=algo, layout="parallel")
+            assert cfg.env == name and cfg.num_envs >= 2048, "the parallel layout is thousands of envs"
+            assert cfg.num_envs > preset(name, algo=algo).num_envs
+
+
+def test_the_layout_follows_the_device_and_the_backend():
+    """``--preset auto``: the parallel preset only on an accelerator with MJX; a CPU, the
+    native backend, or a task without a parallel preset get the CPU preset, each with why."""
+    assert choose_layout("hopper", "ppo", "gpu")[0] == "parallel"
+    assert choose_layout("hopper", "ppo", "tpu", "mjx")[0] == "parallel"
+    layout, why = choose_layout("hopper", "ppo", "cpu")
+    assert layout == "cpu" and "CPU" in why
+    layout, why = choose_layout("hopper", "ppo", "gpu", "native")
+    assert layout == "cpu" and "--backend native" in why
+    layout, why = choose_layout("pointmass", "ppo", "gpu")
+    assert layout == "cpu" and "no parallel preset" in why
+    assert choose_layout("hopper", "trpo", "gpu")[0] == "cpu"
+    with pytest.raises(ValueError, match="no parallel preset for trpo on hopper.*--preset cpu"):
+        preset("hopper", algo="trpo", layout="parallel")
+    with pytest.raises(ValueError, match="unknown preset layout 'wide'; use one of auto, cpu, parallel"):
+        preset("hopper", layout="wide")
+    assert preset("hopper", layout="parallel", learning_rate=1e-3).learning_rate == 1e-3  # overrides on top
+
+
+def test_preset_flag_picks_the_layout_and_logs_the_automatic_choice(monkeypatch):
+    """``--preset`` on the command line: ``auto`` (the default) asks JAX for its platform and
+    logs the pick; an explicit layout is taken as given, flags override it, and ``--preset``
+    with ``--resume`` or an unknown layout is refused."""
+    import jax
+
+    from ppo_jax.train import parse
+
+    logs: list[str] = []
+    cfg = parse(["--env", "hopper"], logs.append)
+    assert cfg.num_envs == preset("hopper").num_envs and len(logs) == 1 and logs[0].startswith("preset: cpu (")
+    cfg = parse(["--env", "hopper", "--preset", "parallel", "--num-envs", "4096"], logs.append)
+    assert cfg.num_envs == 4096 and cfg.unroll_length == PARALLEL_PRESETS["ppo"]["hopper"]["unroll_length"]
+    assert parse(["--env", "hopper", "--preset=cpu"], logs.append) == parse(["--env", "hopper"], lambda _: None)
+    assert len(logs) == 1, "an explicit layout is not logged as a choice"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    cfg = parse(["--env", "hopper", "--backend", "mjx"], logs.append)
+    assert cfg.num_envs == PARALLEL_PRESETS["ppo"]["hopper"]["num_envs"] and logs[-1].startswith("preset: parallel (")
+    assert parse(["--env", "hopper", "--backend", "native"], logs.append).num_envs == preset("hopper").num_envs
+    with pytest.raises(ValueError, match="--preset wide: unknown; use one of auto, cpu, parallel"):
+        parse(["--env", "hopper", "--preset", "wide"])
+    with pytest.raises(ValueError, match="--preset cpu with --resume"):
+        parse(["--resume", "/some/run", "--preset", "cpu"])
 
 
 @pytest.mark.parametrize(
