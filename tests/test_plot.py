@@ -179,12 +179,19 @@ def test_bad_input_is_an_error_without_traceback(runs, broken, args, message, ca
 
 
 def fake_run(
-    root: Path, name: str, wall: list[float], values: list[float], env: str = "pointmass", algo: str = "ppo", **config
+    root: Path,
+    name: str,
+    wall: list[float],
+    values: list[float],
+    env: str = "pointmass",
+    algo: str = "ppo",
+    layout: str = "cpu",
+    **config,
 ) -> Path:
     """A run directory with a preset's config and a metrics.csv of one row per 100 env steps."""
     run_dir = root / name
     run_dir.mkdir()
-    cfg = ppo_jax.preset(env, algo, output_dir=str(root), run_name=name, **config)
+    cfg = ppo_jax.preset(env, algo, layout, output_dir=str(root), run_name=name, **config)
     (run_dir / "config.json").write_text(cfg.to_json())
     with (run_dir / "metrics.csv").open("w", newline="") as f:
         writer = csv.writer(f)
@@ -225,6 +232,19 @@ def test_mixed_tasks_and_algorithms_are_labelled(tmp_path):
     assert labels == ["learning_rate=0.0003", "learning_rate=0.01"]
     path = plot(dirs, output=tmp_path / "mixed.png")
     assert imread(path).shape == (450, 1200, 4)
+
+
+def test_the_layouts_of_a_preset_are_labelled_by_name(tmp_path):
+    """The CPU and the parallel preset of one task differ in a dozen settings; the legend names
+    the layouts instead, whatever the backend; a layout with a setting changed is not one."""
+    wall, values = [0.0, 1.0, 2.0], [1.0, 2.0, 3.0]
+    cpu = fake_run(tmp_path, "cpu", wall, values, env="hopper", backend="native")
+    wide = fake_run(tmp_path, "wide", wall, values, env="hopper", layout="parallel", backend="native")
+    labels = [g.label for g in group_seeds(load_curves([cpu, wide]))]
+    assert labels == ["cpu preset, 8 envs", "parallel preset, 2048 envs"]
+    tuned = fake_run(tmp_path, "tuned", wall, values, env="hopper", layout="parallel", learning_rate=1e-3)
+    labels = [g.label for g in group_seeds(load_curves([cpu, tuned]))]
+    assert "preset" not in labels[1] and "learning_rate=0.001" in labels[1] and "num_envs=2048" in labels[1]
 
 
 def test_wall_time_adds_resumed_segments_and_merges_a_chunks_rows(tmp_path):

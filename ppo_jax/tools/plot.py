@@ -250,12 +250,32 @@ def _compared(settings: dict[str, Any], config: TrainConfig) -> dict[str, str]:
     }
 
 
+def _layout(settings: dict[str, Any], config: TrainConfig) -> str | None:
+    """The preset layout (:data:`ppo_jax.presets.LAYOUTS`) whose settings ``settings`` are,
+    the physics backend aside, or ``None``."""
+    from ppo_jax.presets import LAYOUTS, preset
+
+    for layout in LAYOUTS:
+        try:
+            base = experiment_settings(preset(config.env, config.algo, layout))
+        except ValueError:  # no preset in that layout
+            continue
+        if all(base.get(n) == v for n, v in settings.items() if n != "backend"):
+            return layout
+    return None
+
+
 def _labels(settings: Sequence[dict[str, Any]], curves: Sequence[Sequence[Curve]]) -> list[str]:
     """Each group's settings that differ between groups (see :func:`_compared`), in the
-    config's field order; with one group, its run's name (``"ppo on pointmass"`` for seeds)."""
+    config's field order, or, where every group is a different layout of one task's preset,
+    that layout and its env count (``"parallel preset, 2048 envs"``); with one group, its
+    run's name (``"ppo on pointmass"`` for seeds)."""
     if len(settings) == 1:
         only = curves[0]
         return [only[0].name if len(only) == 1 else f"{only[0].config.algo} on {only[0].config.env}"]
+    layouts = [_layout(s, g[0].config) for s, g in zip(settings, curves, strict=True)]
+    if None not in layouts and len(set(layouts)) == len(layouts):
+        return [f"{layout} preset, {s['num_envs']} envs" for layout, s in zip(layouts, settings, strict=True)]
     compared = [_compared(s, g[0].config) for s, g in zip(settings, curves, strict=True)]
     names = [f.name for f in dataclasses.fields(TrainConfig)]
     # a setting a group does not have (total_timesteps, where it sets no schedule) reads as its preset
