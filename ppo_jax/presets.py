@@ -113,63 +113,46 @@ _SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
 #: What a task needs whatever the algorithm (HumanoidStandup's returns are ~1e5 per episode).
 TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
 
-#: PPO on thousands of envs (``--preset parallel``), the width an accelerator wants; the
-#: update shaped for it (large minibatches, few epochs). Measured on the CPU's native
-#: backend, whose physics MJX follows (docs/RESULTS.md, "The parallel presets").
+#: PPO on thousands of envs (``--preset parallel``), the width an accelerator wants: 2048 envs
+#: x 4-10 steps per iteration and the CPU presets' update (their minibatch size, epochs and
+#: learning rate), so that the Adam steps per env step stay the CPU presets'. Fewer, larger
+#: minibatches or longer unrolls learned far slower per env step (docs/RESULTS.md, "The
+#: parallel presets", which has every run; the humanoids' are this shape, not yet measured).
 _PPO_PARALLEL: dict[str, dict[str, Any]] = {
     "reacher": dict(
+        _PPO_PRESETS["reacher"],
         total_timesteps=4_000_000,
         num_envs=2048,
         unroll_length=10,
         num_minibatches=8,
         update_epochs=10,
-        learning_rate=1e-3,
-        gamma=0.95,
         iterations_per_chunk=5,
         eval_every=2,
         num_eval_envs=32,
     ),
     "halfcheetah": dict(
         _PPO_PRESETS["halfcheetah"],
-        total_timesteps=8_000_000,
+        total_timesteps=3_000_000,
         num_envs=2048,
-        unroll_length=16,
-        num_minibatches=16,
-        update_epochs=8,
-        learning_rate=3e-4,
-        iterations_per_chunk=5,
+        unroll_length=4,
+        num_minibatches=8,
         eval_every=3,
     ),
     "hopper": dict(
         _PPO_PRESETS["hopper"],
-        total_timesteps=6_000_000,
+        total_timesteps=5_000_000,
         num_envs=2048,
-        unroll_length=16,
-        num_minibatches=32,
-        update_epochs=10,
-        normalize_rewards=True,
-        iterations_per_chunk=5,
-        eval_every=3,
+        unroll_length=8,
+        num_minibatches=256,
+        eval_every=2,
     ),
-    "humanoid": dict(
-        _SMALL_BATCH,
-        total_timesteps=50_000_000,
-        num_envs=2048,
-        unroll_length=16,
-        num_minibatches=16,
-        update_epochs=8,
-        iterations_per_chunk=5,
-        eval_every=3,
-    ),
+    "humanoid": dict(_SMALL_BATCH, total_timesteps=10_000_000, num_envs=2048, unroll_length=8, num_minibatches=256),
     "humanoidstandup": dict(
         _SMALL_BATCH,
-        total_timesteps=20_000_000,
+        total_timesteps=5_000_000,
         num_envs=2048,
-        unroll_length=16,
-        num_minibatches=16,
-        update_epochs=8,
-        iterations_per_chunk=5,
-        eval_every=3,
+        unroll_length=8,
+        num_minibatches=256,
         **TASK_EXTRAS["humanoidstandup"],
     ),
 }
