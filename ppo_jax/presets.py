@@ -114,10 +114,10 @@ _SMALL_TASK = dict(total_timesteps=200_000, num_eval_envs=32)
 TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0.01)}
 
 #: PPO on thousands of envs (``--preset parallel``), the width an accelerator wants: 2048 envs
-#: x 4-10 steps per iteration and the CPU presets' update (their minibatch size, epochs and
-#: learning rate), so that the Adam steps per env step stay the CPU presets'. Fewer, larger
-#: minibatches or longer unrolls learned far slower per env step (docs/RESULTS.md, "The
-#: parallel presets", which has every run; the humanoids' are this shape, not yet measured).
+#: x 4-10 steps per iteration. HalfCheetah and Hopper keep their CPU preset's update (minibatch
+#: size, epochs, learning rate), so that the Adam steps per env step stay the CPU preset's:
+#: fewer, larger minibatches learned far slower per env step (docs/RESULTS.md, "The parallel
+#: presets", which has every run; the humanoids' are Hopper's shape, not yet measured).
 _PPO_PARALLEL: dict[str, dict[str, Any]] = {
     "reacher": dict(
         _PPO_PRESETS["reacher"],
