@@ -118,6 +118,9 @@ TASK_EXTRAS: dict[str, dict[str, Any]] = {"humanoidstandup": dict(reward_scale=0
 #: size, epochs, learning rate), so that the Adam steps per env step stay the CPU preset's:
 #: fewer, larger minibatches learned far slower per env step (docs/RESULTS.md, "The parallel
 #: presets", which has every run; the humanoids' are Hopper's shape, not yet measured).
+#: Hopper's parallel shape, the humanoids' too: 2048 envs x 8 steps in 256 minibatches of 64
+#: samples (with the CPU presets' 10 epochs).
+_WIDE_SMALL_MINIBATCHES: dict[str, Any] = dict(num_envs=2048, unroll_length=8, num_minibatches=256)
 _PPO_PARALLEL: dict[str, dict[str, Any]] = {
     "reacher": dict(
         _PPO_PRESETS["reacher"],
@@ -138,22 +141,10 @@ _PPO_PARALLEL: dict[str, dict[str, Any]] = {
         num_minibatches=8,
         eval_every=3,
     ),
-    "hopper": dict(
-        _PPO_PRESETS["hopper"],
-        total_timesteps=5_000_000,
-        num_envs=2048,
-        unroll_length=8,
-        num_minibatches=256,
-        eval_every=2,
-    ),
-    "humanoid": dict(_SMALL_BATCH, total_timesteps=10_000_000, num_envs=2048, unroll_length=8, num_minibatches=256),
+    "hopper": dict(_PPO_PRESETS["hopper"], total_timesteps=5_000_000, eval_every=2, **_WIDE_SMALL_MINIBATCHES),
+    "humanoid": dict(_SMALL_BATCH, total_timesteps=10_000_000, **_WIDE_SMALL_MINIBATCHES),
     "humanoidstandup": dict(
-        _SMALL_BATCH,
-        total_timesteps=5_000_000,
-        num_envs=2048,
-        unroll_length=8,
-        num_minibatches=256,
-        **TASK_EXTRAS["humanoidstandup"],
+        _SMALL_BATCH, total_timesteps=5_000_000, **_WIDE_SMALL_MINIBATCHES, **TASK_EXTRAS["humanoidstandup"]
     ),
 }
 #: The parallel layout's settings per algorithm and task: ``PARALLEL_PRESETS[algo][env]``.
