@@ -9,8 +9,12 @@
 
 from __future__ import annotations
 
+import difflib
 import importlib
+import importlib.util
 import inspect
+import os
+import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -22,7 +26,13 @@ from envs.wrappers import wrap_for_eval, wrap_for_training
 _REGISTRY: dict[str, str | Callable[..., Env]] = {
     "halfcheetah": "envs.halfcheetah:HalfCheetah",
     "hopper": "envs.hopper:Hopper",
+    "walker2d": "envs.walker2d:Walker2d",
+    "ant": "envs.ant:Ant",
+    "swimmer": "envs.swimmer:Swimmer",
     "reacher": "envs.reacher:Reacher",
+    "pusher": "envs.pusher:Pusher",
+    "inverted_pendulum": "envs.pendulum:InvertedPendulum",
+    "inverted_double_pendulum": "envs.pendulum:InvertedDoublePendulum",
     "humanoidstandup": "envs.humanoid:HumanoidStandup",
     "humanoid": "envs.humanoid:Humanoid",
     "pointmass": "envs.pointmass:PointMass",
@@ -33,7 +43,13 @@ _REGISTRY: dict[str, str | Callable[..., Env]] = {
 GYMNASIUM_IDS: dict[str, str] = {
     "halfcheetah": "HalfCheetah-v5",
     "hopper": "Hopper-v5",
+    "walker2d": "Walker2d-v5",
+    "ant": "Ant-v5",
+    "swimmer": "Swimmer-v5",
     "reacher": "Reacher-v5",
+    "pusher": "Pusher-v5",
+    "inverted_pendulum": "InvertedPendulum-v5",
+    "inverted_double_pendulum": "InvertedDoublePendulum-v5",
     "humanoidstandup": "HumanoidStandup-v5",
     "humanoid": "Humanoid-v5",
 }
@@ -44,7 +60,7 @@ BACKENDS = ("mjx", "native")
 BACKEND_CHOICES = ("auto", *BACKENDS)
 
 #: Options of every MuJoCo task that configure its physics backend (Gymnasium's constructors do not take them).
-PHYSICS_OPTIONS = ("solver", "iterations", "ls_iterations", "threads")
+PHYSICS_OPTIONS = ("solver", "iterations", "ls_iterations", "cone", "threads")
 
 
 def check_backend(backend: str) -> None:
@@ -87,6 +103,46 @@ def names() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))
 
 
+def _key(name: str) -> str:
+    """``name`` without case, ``-``, ``_`` or spaces: ``InvertedPendulum`` and ``inverted_pendulum`` meet."""
+    return "".join(c for c in name.lower() if c.isalnum())
+
+
+def canonical(name: str) -> str:
+    """The registered task that ``name`` means: a task's name, a Gymnasium id of one of our
+    tasks (``"Walker2d-v5"``, any case), or a task's name spelled without its case or
+    underscores (``"InvertedPendulum"``).
+
+    Raises ``ValueError`` for anything else, naming the closest tasks and ids; a
+    Gymnasium id of another version (``"Hopper-v4"``) is told which version is ours.
+    """
+    if name in _REGISTRY:
+        return name
+    if ":" in name:
+        return _register_path(name)
+    by_id = {gym_id.lower(): task for task, gym_id in GYMNASIUM_IDS.items()}
+    if name.lower() in by_id:
+        return by_id[name.lower()]
+    spelled = [task for task in _REGISTRY if _key(task) == _key(name)]  # InvertedPendulum, inverted-pendulum
+    if len(spelled) == 1:
+        return spelled[0]
+    base, dash, version = name.rpartition("-")
+    if dash and version.lower().startswith("v") and version[1:].isdigit():
+        for task, gym_id in GYMNASIUM_IDS.items():
+            if _key(gym_id.rpartition("-")[0]) == _key(base):
+                raise ValueError(
+                    f"unknown task {name!r}: the {task} task is Gymnasium's {gym_id} (its model file, rewards and "
+                    f"observation), not {version}; use --env {task} or --env {gym_id}"
+                )
+    choices = {_key(n): n for n in _REGISTRY} | {_key(i): i for i in GYMNASIUM_IDS.values()}
+    close = difflib.get_close_matches(_key(name), list(choices), n=3, cutoff=0.6)
+    hint = f"; did you mean {' or '.join(repr(choices[c]) for c in close)}?" if close else "."
+    raise ValueError(
+        f"unknown task {name!r}{hint} The tasks are {', '.join(names())}, and the Gymnasium ids "
+        f"{', '.join(GYMNASIUM_IDS[n] for n in sorted(GYMNASIUM_IDS))} name theirs"
+    )
+
+
 def register(name: str, cls: str | Callable[..., Env]) -> None:
     """Registers a task class (or its ``"module:Class"`` path) under ``name``.
 
@@ -97,11 +153,56 @@ def register(name: str, cls: str | Callable[..., Env]) -> None:
     _REGISTRY[name] = cls
 
 
+def _register_path(path: str) -> str:
+    """Registers the task class at ``path``, ``"package.module:Class"`` or ``"dir/file.py:Class"``
+    (a user's task, e.g. ``--env examples/puck.py:Puck``), under ``path`` itself, so that a run's
+    config.json names it the same way in any later process; returns ``path``."""
+    where, _, attr = path.rpartition(":")
+    example = "--env my_tasks.py:MyTask or --env my_package.my_tasks:MyTask"
+    if not where or not attr.isidentifier():
+        raise ValueError(f"task {path!r} is not a task name or a path to a task class ({example})")
+    if where.endswith(".py"):
+        file = os.path.abspath(where)
+        if not os.path.isfile(file):
+            raise ValueError(f"task {path!r}: there is no file {file}")
+        key = "ppo_jax_task_" + "".join(c if c.isalnum() else "_" for c in file)
+        module = sys.modules.get(key)
+        if module is None:
+            spec = importlib.util.spec_from_file_location(key, file)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[key] = module
+            try:
+                spec.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[key]
+                raise
+    else:
+        try:
+            module = importlib.import_module(where)
+        except ModuleNotFoundError as err:
+            raise ValueError(
+                f"task {path!r}: cannot import {where!r} ({err}); put its directory on PYTHONPATH, or give the "
+                f"file's path ({example})"
+            ) from None
+    cls = getattr(module, attr, None)
+    if not (isinstance(cls, type) and issubclass(cls, Env)):
+        tasks = sorted(
+            k
+            for k, v in vars(module).items()
+            if isinstance(v, type) and issubclass(v, Env) and v.__module__ == module.__name__
+        )
+        raise ValueError(
+            f"task {path!r}: {where} has no task class {attr!r} (an envs.Env subclass, e.g. of "
+            f"envs.mujoco.MujocoEnv); its task classes: {', '.join(tasks) or 'none'}"
+        )
+    _REGISTRY[path] = cls
+    return path
+
+
 def get_class(name: str) -> Callable[..., Env]:
-    """The class registered under ``name``; raises ``ValueError`` if unknown."""
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown task {name!r}; available tasks: {', '.join(names())}")
-    entry = _REGISTRY[name]
+    """The class registered under ``name`` (or the Gymnasium id of one, :func:`canonical`);
+    raises ``ValueError`` if unknown."""
+    entry = _REGISTRY[canonical(name)]
     if not isinstance(entry, str):
         return entry
     module, cls = entry.split(":")

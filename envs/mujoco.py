@@ -41,7 +41,9 @@ docs/ARCHITECTURE.md, Solver settings).
 
 from __future__ import annotations
 
+import functools
 import os
+import types
 from typing import Any
 
 import gymnasium
@@ -60,6 +62,10 @@ SOLVERS: dict[str, mujoco.mjtSolver] = {
     "pgs": mujoco.mjtSolver.mjSOL_PGS,
 }
 SOLVER_NAMES = {int(v): k for k, v in SOLVERS.items()}
+CONES: dict[str, mujoco.mjtCone] = {
+    "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL,
+    "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC,
+}
 
 
 def asset_path(xml_file: str) -> str:
@@ -80,6 +86,10 @@ class MujocoEnv(Env):
         ``None``: :attr:`mjx_solver` on MJX, the file's own on native.
       iterations: maximum solver iterations (``None``: as for ``solver``).
       ls_iterations: maximum line-search iterations (``None``: as for ``solver``).
+      cone: the friction cone, ``"pyramidal"`` or ``"elliptic"`` (``None``: the file's, pyramidal
+        in every Gymnasium file). MJX orients a contact's pyramid otherwise than MuJoCo's C engine
+        does (its tangent directions), so with frictional contacts of free bodies (the Ant) the two
+        engines agree only with elliptic cones, which do not depend on that orientation.
       threads: native only: threads of the ``mujoco.batch`` that steps the
         environments (``None``: every core this process may use).
     """
@@ -113,6 +123,7 @@ class MujocoEnv(Env):
         solver: str | None = None,
         iterations: int | None = None,
         ls_iterations: int | None = None,
+        cone: str | None = None,
         threads: int | None = None,
     ) -> None:
         check_backend(backend)
@@ -136,6 +147,10 @@ class MujocoEnv(Env):
             raise ValueError(f"unknown solver {solver!r} for backend {backend!r}: use one of {allowed}{hint}")
         if threads is not None and (backend != "native" or int(threads) < 1):
             raise ValueError(f"threads={threads!r} is an option of the native backend, a positive count of threads")
+        if cone is not None:
+            if cone not in CONES:
+                raise ValueError(f"unknown friction cone {cone!r}: use one of {sorted(CONES)}")
+            opt.cone = CONES[cone]
         opt.solver = SOLVERS[solver]
         opt.iterations = int(default_iterations if iterations is None else iterations)
         opt.ls_iterations = int(default_ls if ls_iterations is None else ls_iterations)
@@ -145,11 +160,13 @@ class MujocoEnv(Env):
         self.solver = solver
         self.iterations = int(opt.iterations)
         self.ls_iterations = int(opt.ls_iterations)
+        self.cone = {int(v): k for k, v in CONES.items()}[int(opt.cone)]
         self.mj_model: mujoco.MjModel = mj_model
         self.frame_skip = int(frame_skip)
         self.dt = float(mj_model.opt.timestep) * self.frame_skip
         self.init_qpos: np.ndarray = mj_model.qpos0.copy()  # float64, as Gymnasium's
         self.init_qvel: np.ndarray = np.zeros(mj_model.nv)
+        check_fields(self)
         if backend == "mjx":
             self.physics: Any = MjxPhysics(self)
         else:
@@ -197,12 +214,26 @@ class MujocoEnv(Env):
         return self.mj_model.actuator_ctrlrange[:, 1].astype(np.float32)
 
     def reset(self, key: jax.Array) -> State:
+        self.checked_definition  # noqa: B018  (once per task, on the host, before the first trace)
         key, key_physics = jax.random.split(key)
         qpos, qvel = self._reset_qpos_qvel(key_physics)
         return self.physics.reset(qpos, qvel, key)
 
     def step(self, state: State, action: jax.Array) -> State:
+        self.checked_definition  # noqa: B018
         return self.physics.step(state, action)
+
+    @functools.cached_property
+    def checked_definition(self) -> bool:
+        """Runs the task's definition once on the host (numpy, the model at ``qpos0``) and
+        raises ``ValueError`` saying what to change where it cannot work on both backends: a
+        field it reads but does not list in :attr:`fields` / :attr:`fields_before` (MJX would
+        give it silently, the native backend cannot), a name that is not an ``MjData`` array,
+        an observation that is not one flat vector per environment, or of another size than
+        a declared ``observation_size``, reset noise of the wrong shape, or metrics that differ
+        between reset and step. ``True`` once passed (cached: the check runs once)."""
+        check_definition(self)
+        return True
 
     # ---- the task's definition (see the module docstring)
 
@@ -269,3 +300,88 @@ class MujocoEnv(Env):
             raise ValueError("reset_to is for the MJX backend; the native backend starts from envs.native states")
         key = jax.random.PRNGKey(0) if key is None else key
         return self.physics.reset(qpos, qvel, key, qacc_warmstart)
+
+
+class PhysicsView(types.SimpleNamespace):
+    """What a task's functions see of the physics: ``qpos``, ``qvel``, ``ctrl`` and the fields
+    the task lists; reading any other field raises an ``AttributeError`` that says how to list it."""
+
+    def __getattr__(self, name: str) -> Any:  # only called for attributes that are not there
+        if name.startswith("__"):
+            raise AttributeError(name)
+        have = ", ".join(sorted(vars(self)))
+        if not isinstance(getattr(mujoco.MjData, name, None), property):
+            raise AttributeError(f"the physics has no field {name!r} (mujoco.MjData has none); the task sees {have}")
+        raise AttributeError(
+            f"the task reads the physics field {name!r}, which it does not list: add it to the task's `fields` "
+            f"(read after a step and at reset; `fields_before` too where the reward reads it from the state before "
+            f"the step), e.g. fields = ({name!r},). It sees {have}"
+        )
+
+
+def check_fields(task: MujocoEnv) -> None:
+    """Raises ``ValueError`` unless the task's :attr:`~MujocoEnv.fields` and
+    :attr:`~MujocoEnv.fields_before` name ``MjData`` arrays (``fields_before`` among ``fields``)."""
+    who = type(task).__name__
+    data = mujoco.MjData(task.mj_model)
+    for attr in ("fields", "fields_before"):
+        names = getattr(task, attr)
+        if isinstance(names, str) or not all(isinstance(f, str) for f in names):
+            raise ValueError(f"{who}.{attr} must be a tuple of field names, e.g. ('xpos',); got {names!r}")
+        for f in names:
+            if f in ("qpos", "qvel", "ctrl"):
+                raise ValueError(f"{who}.{attr} lists {f!r}, which every task sees anyway: drop it")
+            if not isinstance(getattr(data, f, None), np.ndarray):
+                raise ValueError(f"{who}.{attr} lists {f!r}, which is not an array field of mujoco.MjData")
+    missing = sorted(set(task.fields_before) - set(task.fields))
+    if missing:
+        raise ValueError(
+            f"{who}.fields_before lists {missing}, which fields must list too (they are read after a step)"
+        )
+
+
+def check_definition(task: MujocoEnv) -> None:
+    """The check of :attr:`MujocoEnv.checked_definition` (raises ``ValueError``)."""
+    who = type(task).__name__
+    model = task.mj_model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+
+    def view(names: tuple[str, ...]) -> PhysicsView:
+        arrays = {"qpos": data.qpos, "qvel": data.qvel, "ctrl": data.ctrl, **{f: getattr(data, f) for f in names}}
+        return PhysicsView(**{k: np.array(v)[None] for k, v in arrays.items()})
+
+    d, before = view(task.fields), view(task.fields_before)
+    action = np.zeros((1, model.nu), np.float32)
+    try:
+        obs = np.asarray(task._get_obs(d, np))
+        reset_metrics = task._reset_metrics(d, np)
+        reward, terminated, metrics = task._transition(before, d, action, np)
+    except AttributeError as err:
+        raise ValueError(f"{who}: {err}") from None
+    if obs.ndim != 2 or obs.shape[0] != 1:
+        raise ValueError(
+            f"{who}._get_obs must return one flat vector per environment (shape [..., k]: concatenate the parts "
+            f"along axis=-1); for one environment it returned shape {obs.shape[1:]}"
+        )
+    declared = getattr(type(task), "observation_size", None)
+    if isinstance(declared, int) and declared != obs.shape[-1]:
+        raise ValueError(
+            f"{who} declares observation_size = {declared}, but _get_obs returns {obs.shape[-1]} numbers; "
+            "fix one of them (or drop the declaration: the size is read from _get_obs)"
+        )
+    for label, value in (("reward", reward), ("terminated", terminated)):
+        if np.size(value) != 1:
+            raise ValueError(
+                f"{who}._transition's {label} must be one number per environment, got shape {np.shape(value)[1:]}"
+            )
+    if sorted(reset_metrics) != sorted(metrics):
+        raise ValueError(
+            f"{who}: _reset_metrics reports {sorted(reset_metrics)} but _transition {sorted(metrics)}; report the same names"
+        )
+    qpos, qvel = jax.eval_shape(task._reset_qpos_qvel, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    if qpos.shape != (model.nq,) or qvel.shape != (model.nv,):
+        raise ValueError(
+            f"{who}._reset_qpos_qvel must return qpos[{model.nq}] and qvel[{model.nv}] (the model's nq and nv), "
+            f"got {qpos.shape} and {qvel.shape}"
+        )

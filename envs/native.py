@@ -62,6 +62,7 @@ import numpy as np
 from flax import struct
 
 from envs.base import MAXVAL, State
+from envs.mujoco import PhysicsView
 
 #: Arena of each ``MjData`` of a persistent batch (see the module docstring).
 ARENA_BYTES = 512 * 1024
@@ -237,13 +238,11 @@ class NativePhysics:
             with self._lock:
                 self._pool[nsim].append(b)
 
-    def _frame(self, rows: np.ndarray, derived: dict[str, np.ndarray]) -> types.SimpleNamespace:
+    def _frame(self, rows: np.ndarray, derived: dict[str, np.ndarray]) -> PhysicsView:
         """The task's view of ``rows`` (``[n, nstate]``) and the derived fields."""
-        return types.SimpleNamespace(
-            qpos=rows[:, self._qpos], qvel=rows[:, self._qvel], ctrl=rows[:, self._ctrl], **derived
-        )
+        return PhysicsView(qpos=rows[:, self._qpos], qvel=rows[:, self._qvel], ctrl=rows[:, self._ctrl], **derived)
 
-    def _pack_before(self, d: types.SimpleNamespace, n: int) -> np.ndarray:
+    def _pack_before(self, d: PhysicsView, n: int) -> np.ndarray:
         parts = [np.reshape(getattr(d, f), (n, -1)) for f in self.task.fields_before]
         return np.concatenate(parts, axis=1) if parts else np.zeros((n, 0))
 

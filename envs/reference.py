@@ -17,14 +17,14 @@ from typing import Any
 import numpy as np
 
 from envs import gymnasium_id
-from envs.mujoco import SOLVERS, MujocoEnv
+from envs.mujoco import CONES, SOLVERS, MujocoEnv
 
 
 def make_native(name: str, like: MujocoEnv | None = None, **options: Any) -> Any:
     """``gymnasium.make`` of task ``name``'s Gymnasium id with ``options``.
 
-    With ``like``, the native model's solver, iterations and line-search
-    iterations are set to that task's; without, the file's own are kept.
+    With ``like``, the native model's solver, iterations, line-search iterations
+    and friction cone are set to that task's; without, the file's own are kept.
     """
     import gymnasium
 
@@ -34,6 +34,7 @@ def make_native(name: str, like: MujocoEnv | None = None, **options: Any) -> Any
         opt.solver = SOLVERS[like.solver]
         opt.iterations = like.iterations
         opt.ls_iterations = like.ls_iterations
+        opt.cone = CONES[like.cone]
     return env
 
 
@@ -63,11 +64,15 @@ class Transitions:
     terminated: np.ndarray  # bool[N]
     info: dict[str, np.ndarray]  # the scalar info entries, each [N]
     episode_step: np.ndarray  # [N] steps since the episode's reset
+    before: dict[str, np.ndarray]  # the derived fields asked for, as MjData held them before each step
 
 
-def collect_transitions(env: Any, n: int, stride: int, seed: int) -> Transitions:
+def collect_transitions(env: Any, n: int, stride: int, seed: int, fields: tuple[str, ...] = ()) -> Transitions:
     """Every ``stride``-th step of a seeded uniform-random-action rollout of the
-    native ``env``, reset whenever an episode ends, ``n`` of them."""
+    native ``env``, reset whenever an episode ends, ``n`` of them; with the derived
+    ``fields`` (a task's ``fields_before``, e.g. ``xpos``) as ``MjData`` held them before
+    each step: computed at the start of the previous step's last substep, not at its
+    ``qpos``, so a reward that reads them from the state before a step needs these."""
     env.action_space.seed(seed)
     env.reset(seed=seed)
     rows: list[dict] = []
@@ -75,10 +80,13 @@ def collect_transitions(env: Any, n: int, stride: int, seed: int) -> Transitions
     while len(rows) < n:
         action = env.action_space.sample()
         before = physics_state(env) if total % stride == 0 else None
+        derived = {f: getattr(env.unwrapped.data, f).copy() for f in fields} if before is not None else None
         obs, reward, terminated, truncated, info = env.step(action)
         if before is not None:
             scalars = {k: float(v) for k, v in info.items() if np.ndim(v) == 0}
-            rows.append(dict(state=before, action=action, obs=obs, reward=reward, term=terminated, info=scalars, t=t))
+            rows.append(
+                dict(state=before, action=action, obs=obs, reward=reward, term=terminated, info=scalars, t=t, f=derived)
+            )
         t, total = t + 1, total + 1
         if terminated or truncated:
             env.reset()
@@ -93,4 +101,5 @@ def collect_transitions(env: Any, n: int, stride: int, seed: int) -> Transitions
         terminated=np.array([r["term"] for r in rows]),
         info={k: np.array([r["info"][k] for r in rows]) for k in rows[0]["info"]},
         episode_step=np.array([r["t"] for r in rows]),
+        before={f: np.stack([r["f"][f] for r in rows]) for f in fields},
     )

@@ -47,6 +47,8 @@ import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts
 from ppo_jax.cli import make_callable, parse_command
 from ppo_jax.presets import PUBLISHED
 
+#: The tasks of the published comparison (the default ``--tasks``); any task with a Gymnasium
+#: twin (``envs.GYMNASIUM_IDS``: all eleven of Gymnasium's MuJoCo suite) can be given, by name or id.
 TASKS = ("halfcheetah", "hopper", "reacher", "humanoid", "humanoidstandup")
 ALGOS = ("ppo", "a2c", "trpo")
 
@@ -76,6 +78,7 @@ class CompareArgs:
     settings: Literal["sb3", "tuned"] = "sb3"
     """``sb3``: the settings of the published comparison; ``tuned``: the presets."""
     tasks: tuple[str, ...] = TASKS
+    """Tasks by name or Gymnasium id: any of the eleven with a Gymnasium twin (default: the published comparison's five)."""
     algos: tuple[str, ...] = ALGOS
     seeds: int = 3
     """Seeds 0 .. N-1 of every (task, algorithm)."""
@@ -189,12 +192,17 @@ class _Progress:
 
 def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry]:
     """Runs (or continues) the experiment; returns its entries and writes its files."""
+    import envs
     from ppo_jax.host.sweep import SWEEP_FILE
     from ppo_jax.sweep import sweep
 
-    unknown = [t for t in args.tasks if t not in TASKS]
-    if unknown:
-        raise ValueError(f"tasks {unknown} are not MuJoCo tasks of the comparison; choose from {', '.join(TASKS)}")
+    tasks = [envs.canonical(t) for t in args.tasks]  # names or Gymnasium ids; unknown ones are refused
+    unscored = [t for t in tasks if t not in envs.GYMNASIUM_IDS]
+    if unscored:
+        raise ValueError(
+            f"tasks {unscored} have no Gymnasium twin to score them in; the comparison takes "
+            f"{', '.join(sorted(envs.GYMNASIUM_IDS))}"
+        )
     bad_algos = [a for a in args.algos if a not in ALGOS]
     if bad_algos:
         raise ValueError(f"algos {bad_algos} are unknown; choose from {', '.join(ALGOS)}")
@@ -205,7 +213,7 @@ def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry
     episodes = 2 if args.quick else args.episodes
 
     configs = {}
-    for task in args.tasks:
+    for task in tasks:
         for algo in args.algos:
             over: dict[str, Any] = dict(backend=args.backend, output_dir=str(out), progress=False, seed=0)
             if args.total_timesteps:

@@ -70,7 +70,7 @@ class TrainConfig:
 
     # ---- task
     env: str = "halfcheetah"
-    """Task name (see ``envs.names()``)."""
+    """Task name (see ``envs.names()``) or its Gymnasium id (``Walker2d-v5``), kept as the name."""
     backend: Backend = "auto"
     """Physics of the MuJoCo tasks: ``mjx`` (MuJoCo's JAX port; runs on any device, GPUs
     included), ``native`` (MuJoCo's C engine through ``mujoco.batch``, stepped from inside
@@ -214,6 +214,7 @@ class TrainConfig:
     """The Weights & Biases project of ``--wandb``."""
 
     def __post_init__(self) -> None:
+        _canonical_task(self)
         _resolve_algorithm_defaults(self)
         if _VALIDATING.get():
             _validate(self)
@@ -344,6 +345,18 @@ def _divisor_near(n: int, target: int) -> int:
     return min(divisors, key=lambda d: (abs(d - target), -d))
 
 
+def _canonical_task(c: TrainConfig) -> None:
+    """``env`` as the registered task's name where it is a Gymnasium id of one (``Walker2d-v5``
+    becomes ``walker2d``), so that the run's config.json, presets and logs name the task one way;
+    an unknown name is left for the validation to refuse."""
+    import envs
+
+    try:
+        object.__setattr__(c, "env", envs.canonical(c.env))
+    except ValueError:
+        pass
+
+
 def _validate(c: TrainConfig) -> None:
     """Raises ``ValueError`` naming the field, the value and what would work."""
 
@@ -433,7 +446,10 @@ def _validate(c: TrainConfig) -> None:
     # The registry lists the tasks; import lazily so config stays cheap.
     import envs
 
-    need(c.env in envs.names(), f"env={c.env!r} is not a task; available: {', '.join(envs.names())}")
+    try:
+        envs.canonical(c.env)
+    except ValueError as err:
+        raise ValueError(f"env={c.env!r}: {err}") from None
     envs.check_backend(c.backend)
     envs.check_options(c.env, c.env_kwargs)
     need(

@@ -27,6 +27,20 @@ _SMALL_BATCH: dict[str, Any] = dict(
     num_eval_envs=16,
 )
 
+#: 64 envs x 64 steps per update, 10 epochs of 4 minibatches (1024 samples): 40 Adam steps per
+#: 4,096 env steps, the cheap update of HalfCheetah's preset, with SB3's other defaults.
+_WIDE_CHEAP: dict[str, Any] = dict(
+    num_envs=64,
+    unroll_length=64,
+    num_minibatches=4,
+    update_epochs=10,
+    learning_rate=3e-4,
+    normalize_rewards=True,
+    iterations_per_chunk=10,
+    eval_every=5,
+    num_eval_envs=16,
+)
+
 #: PPO's per-task settings: the published score within minutes on a 2-core CPU's native
 #: backend (see docs/RESULTS.md, "Presets against the published scores").
 _PPO_PRESETS: dict[str, dict[str, Any]] = {
@@ -95,6 +109,27 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     # rate annealed, rewards normalised by the discounted return's scale.
     "humanoid": dict(_SMALL_BATCH, total_timesteps=2_000_000),
     "humanoidstandup": dict(_SMALL_BATCH, total_timesteps=1_000_000),
+    # Hopper's preset (SB3's PPO defaults on 8 envs x 256 steps, the learning rate annealed)
+    # on Hopper's sibling.
+    "walker2d": dict(
+        total_timesteps=3_000_000,
+        num_envs=8,
+        unroll_length=256,
+        num_minibatches=32,
+        update_epochs=10,
+        learning_rate=3e-4,
+        anneal_lr=True,
+        iterations_per_chunk=10,
+        num_eval_envs=16,
+    ),
+    # HalfCheetah's wide layout (64 envs x 64 steps, 10 epochs of 1024-sample minibatches),
+    # rewards normalised, the learning rate annealed.
+    "ant": dict(_WIDE_CHEAP, total_timesteps=2_000_000, anneal_lr=True),
+    # RL Zoo's Swimmer setting that matters, gamma 0.9999 (the reward is a slow drift forward).
+    "swimmer": dict(_WIDE_CHEAP, total_timesteps=1_000_000, gamma=0.9999),
+    "pusher": dict(_WIDE_CHEAP, total_timesteps=1_000_000),
+    "inverted_pendulum": dict(_WIDE_CHEAP, total_timesteps=300_000),
+    "inverted_double_pendulum": dict(_WIDE_CHEAP, total_timesteps=1_000_000),
 }
 
 
@@ -195,6 +230,12 @@ PUBLISHED: dict[str, list[tuple[float, str]]] = {
     "reacher": [(-4.1, "Tianshou")],
     "humanoid": [(787.0, "Tianshou"), (716.0, "CleanRL")],
     "humanoidstandup": [(109_326.0, "CleanRL, 8M steps")],
+    "walker2d": [(3588.5, "Tianshou"), (3478.8, "SB3 RL Zoo"), (2288.0, "CleanRL")],
+    "ant": [(3258.4, "Tianshou"), (1327.2, "SB3 RL Zoo")],
+    "swimmer": [(281.6, "SB3 RL Zoo"), (66.7, "Tianshou")],
+    "pusher": [(-40.4, "CleanRL")],
+    "inverted_pendulum": [(1000.0, "Tianshou"), (963.1, "CleanRL")],
+    "inverted_double_pendulum": [(9231.3, "Tianshou")],
 }
 
 
@@ -208,6 +249,9 @@ def choose_layout(env: str, algo: str, platform: str, backend: str = "auto") -> 
     platform is ``platform`` (``jax.default_backend()``) and physics ``backend`` is asked
     for: ``parallel`` on an accelerator with MJX (thousands of envs per update is what it
     runs well), ``cpu`` otherwise (a CPU, the native backend, or no parallel preset)."""
+    import envs
+
+    env = envs.canonical(env)
     if env not in PARALLEL_PRESETS.get(algo, {}):
         return "cpu", f"{algo} has no parallel preset for {env}"
     if platform == "cpu":
@@ -224,6 +268,9 @@ def preset(env: str, algo: str = "ppo", layout: str = "cpu", **overrides: Any) -
     A task without a ``cpu`` preset gets the algorithm's defaults; ``parallel`` where
     there is none, an unknown layout and an unknown algorithm are refused (``ValueError``).
     """
+    import envs
+
+    env = envs.canonical(env)
     if layout == "parallel":
         if env not in PARALLEL_PRESETS.get(algo, {}):
             have = ", ".join(f"{a} on {e}" for a, t in PARALLEL_PRESETS.items() for e in t)

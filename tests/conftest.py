@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 from ppo_jax import TrainConfig  # noqa: E402
 from ppo_jax.cli import enable_compilation_cache  # noqa: E402
 from ppo_jax.core.gae import compute_gae  # noqa: E402
+from ppo_jax.tools import gl as _gl  # noqa: E402
 
 enable_compilation_cache()
 
@@ -38,7 +39,28 @@ REPO = Path(__file__).resolve().parent.parent
 #: batch axis, so each task's reset and step compile once per session. The
 #: humanoids' batched step costs about 5 ms per environment on a 2-core CPU, and
 #: the open-loop fidelity test runs 50 of them, so the humanoids get a smaller batch.
-MJX_BATCH: dict[str, int] = {"halfcheetah": 128, "hopper": 128, "reacher": 128, "humanoid": 32, "humanoidstandup": 32}
+MJX_BATCH: dict[str, int] = {
+    "halfcheetah": 128,
+    "hopper": 128,
+    "walker2d": 128,
+    "ant": 64,
+    "swimmer": 128,
+    "reacher": 128,
+    "pusher": 128,
+    "inverted_pendulum": 128,
+    "inverted_double_pendulum": 128,
+    "humanoid": 32,
+    "humanoidstandup": 32,
+}
+
+
+#: Options of the compiled MJX tasks where they differ from the task's defaults. The Ant's
+#: frictional contacts of a free body need elliptic cones for MJX and MuJoCo's C engine to
+#: agree: with the file's pyramidal ones, MJX orients each contact's pyramid otherwise (its
+#: tangent directions; ``envs.mujoco.MujocoEnv``, ``cone``), and one in six steps from
+#: Gymnasium's states differs by up to 1.4 (1 + |x|) on the observation. The fidelity tests
+#: compare both engines with the same cone (``envs.reference.make_native(like=...)``).
+MJX_OPTIONS: dict[str, dict[str, Any]] = {"ant": {"cone": "elliptic"}}
 
 
 #: The one MuJoCo task of the default test tier (``pytest``): its MJX programs compile once
@@ -92,7 +114,7 @@ class CompiledTask:
 def _compile_task(name: str) -> CompiledTask:
     import envs
 
-    env = envs.make(name)
+    env = envs.make(name, **MJX_OPTIONS.get(name, {}))
     traces = {"start": 0, "step": 0}
 
     def start(key, qpos, qvel, qacc_warmstart, given):
@@ -294,3 +316,18 @@ def check_failed_step_bootstraps_from_last_obs(pre_obs, final_obs, reward, termi
     zeroed[i] = 0.0
     old = [gae_with_value_at_zero(pre_obs, zeroed, reward, terminated, truncated, z)[i] for z in (0.0, 1e3)]
     assert old[0] != old[1]
+
+
+# Rendering (test_video, test_suite).
+
+#: Tests that render with OpenGL: skipped where no library to render with is installed.
+needs_gl = pytest.mark.skipif(
+    not (
+        os.environ.get("MUJOCO_GL")
+        or os.environ.get("DISPLAY")
+        or _gl._find_library("EGL")
+        or _gl._find_library("OSMesa")
+    ),
+    reason="no OpenGL library to render with (install libegl1 libgl1-mesa-dri, or libosmesa6)",
+)
+

@@ -64,3 +64,10 @@ def test_quick_experiment_fails_soft_skips_and_retries(tmp_path):
     assert "2,609.0 (Tianshou)" in table  # the published figure beside PPO
     assert (tmp_path / "hopper.png").stat().st_size > 10_000
     assert any("about" in line and "left in the experiment" in line for line in logs)
+
+
+def test_tasks_are_named_or_ids_of_gymnasiums_and_others_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="pointmass.*no Gymnasium twin.*ant, halfcheetah"):
+        compare(CompareArgs(tasks=("Walker2d-v5", "pointmass"), quick=True, output_dir=str(tmp_path)))
+    with pytest.raises(ValueError, match="unknown task 'Walker2d-v3'.*Gymnasium's Walker2d-v5"):
+        compare(CompareArgs(tasks=("Walker2d-v3",), quick=True, output_dir=str(tmp_path)))

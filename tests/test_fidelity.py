@@ -62,7 +62,19 @@ ONE_STEP_SAMPLES = 256
 #: 1000-step tasks' samples span a whole episode, the Reacher's 15 episodes of 50 steps; the
 #: Hopper and the Humanoid fall within a few dozen random-action steps, so theirs span many
 #: episodes (their terminating steps included).
-STRIDE = {"halfcheetah": 4, "hopper": 3, "reacher": 3, "humanoid": 3, "humanoidstandup": 4}
+STRIDE = {
+    "halfcheetah": 4,
+    "hopper": 3,
+    "walker2d": 3,
+    "ant": 4,
+    "swimmer": 4,
+    "reacher": 3,
+    "pusher": 3,
+    "inverted_pendulum": 1,
+    "inverted_double_pendulum": 1,
+    "humanoid": 3,
+    "humanoidstandup": 4,
+}
 SEED = 0
 OPEN_LOOP_STEPS = 50
 OPEN_LOOP_SEED = 1000  # native reset seeds OPEN_LOOP_SEED + i for the i-th of the batch
@@ -95,6 +107,52 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
         "reward_dist": 1e-6,  # 1.3e-7
         "reward_ctrl": 1e-6,  # 5.7e-8
         "info": 1e-6,  # no other scalar entries
+    },
+    "walker2d": {
+        "obs": 1e-4,  # 5.9e-5, qvel
+        "reward": 1e-5,  # 6.5e-6
+        "reward_forward": 6e-6,  # 3.5e-6
+        "reward_ctrl": 1e-6,  # 0: a function of the action only
+        "reward_survive": 1e-6,  # 0
+        "info": 6e-6,  # 3.5e-6, x_velocity
+    },
+    # With elliptic cones on both engines (conftest.MJX_OPTIONS) and Newton 10 / 20: all samples
+    # but ONE_STEP_OUTLIERS (a foot's contact switching within the step, see ONE_STEP_OUTLIER_TOL).
+    "ant": {
+        "obs": 2e-3,
+        "reward": 2e-3,
+        "reward_forward": 2e-3,
+        "reward_ctrl": 1e-6,  # 1.1e-7: a function of the action only
+        "reward_contact": 1e-4,  # 4.9e-5, from cfrc_ext
+        "reward_survive": 1e-6,  # 0
+        "info": 2e-3,
+    },
+    "swimmer": {
+        "obs": 6e-6,  # 3.5e-6
+        "reward": 4e-6,  # 2.3e-6
+        "reward_forward": 4e-6,  # 2.3e-6
+        "reward_ctrl": 1e-6,  # 1.5e-11
+        "info": 6e-6,  # 3.8e-6, y_velocity
+    },
+    "pusher": {
+        "obs": 3e-5,  # 1.7e-5, qvel
+        "reward": 1e-6,  # 1.0e-7
+        "reward_dist": 1e-6,  # 2.3e-8
+        "reward_ctrl": 1e-6,  # 9.4e-8
+        "reward_near": 1e-6,  # 6.4e-8
+        "info": 1e-6,  # no other scalar entries
+    },
+    "inverted_pendulum": {
+        "obs": 1e-6,  # 2.1e-7
+        "reward": 1e-6,  # 0: 1 until the step that terminates
+        "reward_survive": 1e-6,  # 0
+        "info": 1e-6,  # no other scalar entries
+    },
+    "inverted_double_pendulum": {
+        "obs": 2e-6,  # 9.2e-7
+        "reward": 1e-6,  # 1.8e-7
+        "reward_survive": 1e-6,  # 0
+        "info": 1e-6,  # 2.4e-7, distance_penalty
     },
     "humanoid": {
         "obs/qpos": 1e-5,  # 5.4e-6
@@ -129,7 +187,7 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
 }
 #: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
 #: module docstring), per compared quantity, and the tolerance that holds for them.
-ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6}
+ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6, "ant": 40}
 #: HalfCheetah: mujoco 4.0.1's draw of states (constraints.txt) has none over its tolerances;
 #: mujoco 4.1.0 rounds its last bits otherwise, so the chaotic native rollout draws other states,
 #: one of them a contact where 1e-6 perturbations move native by 2.9e-3: obs 3.4e-4 there (MJX
@@ -137,7 +195,7 @@ ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6}
 #: quantity over, the worst 4.7e-4 (obs) and 1.4e-4 (reward).
 #: HumanoidStandup: at Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203
 #: (cfrc_ext), 0.0186 (qvel); at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
-ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05}
+ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05, "ant": 0.06}
 
 #: Open-loop tolerances, on batch-size episodes from native reset states: the reset
 #: observation, the return of the first 10 steps and of the first 50 (both up to a
@@ -161,6 +219,22 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
         "return_50": 2e-5,  # 5.5e-6
         "mean_return_50": 1e-6,  # 4e-8
     },
+    "walker2d": {
+        "reset_obs": 1e-6,  # 2.7e-8
+        "return_10": 5e-5,  # 2.4e-5
+        "return_50": 8e-5,  # 3.9e-5
+        "mean_return_50": 1e-5,  # 4.1e-6
+    },
+    "ant": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
+    "swimmer": {
+        "reset_obs": 1e-6,  # 3.5e-9
+        "return_10": 3e-6,  # 1.3e-6
+        "return_50": 3e-5,  # 1.6e-5
+        "mean_return_50": 4e-6,  # 2e-6
+    },
+    "pusher": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
+    "inverted_pendulum": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
+    "inverted_double_pendulum": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
     "humanoid": {
         "reset_obs": 2e-6,  # 8.1e-7, cinert and cvel
         "return_10": 2e-5,  # 7.0e-6
@@ -221,7 +295,8 @@ def test_one_step_matches_native(name, compiled_task):
     other scalar info entries."""
     task = compiled_task(name)
     native_gym = native_env(task)
-    native = collect_transitions(native_gym, ONE_STEP_SAMPLES, STRIDE[name], SEED)
+    fields = task.env.fields_before
+    native = collect_transitions(native_gym, ONE_STEP_SAMPLES, STRIDE[name], SEED, fields)
     native_gym.close()
     n = task.batch_size
     assert ONE_STEP_SAMPLES % n == 0
@@ -229,6 +304,10 @@ def test_one_step_matches_native(name, compiled_task):
     for i in range(0, ONE_STEP_SAMPLES, n):
         rows = slice(i, i + n)
         state = task.init(native.qpos[rows], native.qvel[rows], native.qacc_warmstart[rows])
+        # The fields the reward reads from before the step (Ant's and Humanoid's positions) as
+        # Gymnasium's data held them: from the previous step's last substep, not at this qpos.
+        given = {f: np.asarray(native.before[f][rows], np.float32) for f in fields}
+        state = state.replace(physics=state.physics.replace(**given))
         chunks.append(jax.device_get(task.step(state, native.action[rows])))
     out = jax.tree.map(lambda *x: np.concatenate(x), *chunks)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,9 +13,7 @@ import envs
 import ppo_jax
 from envs.mujoco import mjx
 
-MJX_TASKS = [n for n in envs.names() if n != "pointmass"]
-OBS_SIZES = {"halfcheetah": 17, "hopper": 11, "reacher": 10, "humanoid": 348, "humanoidstandup": 348}
-ACTION_SIZES = {"halfcheetah": 6, "hopper": 3, "reacher": 2, "humanoid": 17, "humanoidstandup": 17}
+MJX_TASKS = list(envs.GYMNASIUM_IDS)
 
 
 @pytest.mark.parametrize("name", tiered(MJX_TASKS))
@@ -23,8 +22,12 @@ def test_env_contract(name, compiled_task):
     batched reset and step (the same programs the fidelity tests use)."""
     task = compiled_task(name)
     env, n = task.env, task.batch_size
-    assert env.observation_size == OBS_SIZES[name]  # Gymnasium v5 sizes
-    assert env.action_size == ACTION_SIZES[name] == env.action_low.shape[0] == env.action_high.shape[0]
+    reference = gymnasium.make(envs.gymnasium_id(name))
+    assert (env.observation_size,) == reference.observation_space.shape  # Gymnasium v5's sizes and bounds
+    assert (env.action_size,) == reference.action_space.shape == env.action_low.shape == env.action_high.shape
+    np.testing.assert_array_equal(env.action_low, reference.action_space.low)
+    np.testing.assert_array_equal(env.action_high, reference.action_space.high)
+    reference.close()
 
     key = jax.random.PRNGKey(0)
     s0 = task.reset(jax.random.split(key, n))

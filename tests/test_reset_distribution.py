@@ -56,8 +56,20 @@ NATIVE_CHUNK = 256
 GYM_SEED = 0
 OUR_SEED = {"mjx": 1, "native": 2}
 #: Observation sizes (Gymnasium v5 defaults), and the extra statistics of each task.
-OBS_SIZE = {"halfcheetah": 17, "hopper": 11, "reacher": 10, "humanoid": 348, "humanoidstandup": 348}
-EXTRA = {"reacher": ("goal radius",)}
+OBS_SIZE = {
+    "halfcheetah": 17,
+    "hopper": 11,
+    "walker2d": 17,
+    "ant": 105,
+    "swimmer": 8,
+    "reacher": 10,
+    "pusher": 23,
+    "inverted_pendulum": 4,
+    "inverted_double_pendulum": 9,
+    "humanoid": 348,
+    "humanoidstandup": 348,
+}
+EXTRA = {"reacher": ("goal radius",), "pusher": ("object's distance from the goal",)}
 #: The parts of the humanoids' observation, in order, to name a dimension.
 HUMANOID_OBS_PARTS = {"qpos": 22, "qvel": 23, "cinert": 130, "cvel": 78, "qfrc_actuator": 17, "cfrc_ext": 78}
 
@@ -81,6 +93,8 @@ def columns(name: str, obs: np.ndarray) -> tuple[list[str], np.ndarray]:
     extra = []
     if name == "reacher":  # obs[4:6] is the goal's (x, y)
         extra.append(np.hypot(obs[:, 4], obs[:, 5]))
+    if name == "pusher":  # obs[17:20] is the object's position, obs[20:23] the goal's
+        extra.append(np.hypot(obs[:, 17] - obs[:, 20], obs[:, 18] - obs[:, 21]))
     assert len(extra) == len(EXTRA.get(name, ()))
     return labels + list(EXTRA.get(name, ())), np.column_stack([obs, *extra])
 

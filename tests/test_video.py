@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import warnings
@@ -10,21 +9,11 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from conftest import NATIVE_TINY, TINY_CONFIG
+from conftest import NATIVE_TINY, TINY_CONFIG, needs_gl
 
 import ppo_jax
 from ppo_jax import TrainConfig, video
 from ppo_jax.tools import gl
-
-needs_gl = pytest.mark.skipif(
-    not (
-        os.environ.get("MUJOCO_GL")
-        or os.environ.get("DISPLAY")
-        or gl._find_library("EGL")
-        or gl._find_library("OSMesa")
-    ),
-    reason="no OpenGL library to render with (install libegl1 libgl1-mesa-dri, or libosmesa6)",
-)
 
 
 @pytest.fixture(scope="module")
