@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import abc
 import functools
+import types
 from collections.abc import Mapping
 from typing import Any
 
@@ -107,3 +108,22 @@ class Env(abc.ABC):
     @property
     def unwrapped(self) -> Env:
         return self
+
+
+class PhysicsView(types.SimpleNamespace):
+    """What a task's functions see of the physics: ``qpos``, ``qvel``, ``ctrl`` and the fields
+    the task lists; reading any other field raises an ``AttributeError`` that says how to list it."""
+
+    def __getattr__(self, name: str) -> Any:  # only called for attributes that are not there
+        if name.startswith("__"):
+            raise AttributeError(name)
+        have = ", ".join(sorted(vars(self)))
+        import mujoco
+
+        if not isinstance(getattr(mujoco.MjData, name, None), property):
+            raise AttributeError(f"the physics has no field {name!r} (mujoco.MjData has none); the task sees {have}")
+        raise AttributeError(
+            f"the task reads the physics field {name!r}, which it does not list: add it to the task's `fields` "
+            f"(read after a step and at reset; `fields_before` too where the reward reads it from the state before "
+            f"the step), e.g. fields = ({name!r},). It sees {have}"
+        )

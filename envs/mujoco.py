@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import functools
 import os
-import types
 from typing import Any
 
 import gymnasium
@@ -53,7 +52,7 @@ import mujoco
 import numpy as np
 
 from envs import PHYSICS_OPTIONS, check_backend
-from envs.base import Env, State
+from envs.base import Env, PhysicsView, State
 from envs.mjx import MjxPhysics, mjx
 
 SOLVERS: dict[str, mujoco.mjtSolver] = {
@@ -300,23 +299,6 @@ class MujocoEnv(Env):
             raise ValueError("reset_to is for the MJX backend; the native backend starts from envs.native states")
         key = jax.random.PRNGKey(0) if key is None else key
         return self.physics.reset(qpos, qvel, key, qacc_warmstart)
-
-
-class PhysicsView(types.SimpleNamespace):
-    """What a task's functions see of the physics: ``qpos``, ``qvel``, ``ctrl`` and the fields
-    the task lists; reading any other field raises an ``AttributeError`` that says how to list it."""
-
-    def __getattr__(self, name: str) -> Any:  # only called for attributes that are not there
-        if name.startswith("__"):
-            raise AttributeError(name)
-        have = ", ".join(sorted(vars(self)))
-        if not isinstance(getattr(mujoco.MjData, name, None), property):
-            raise AttributeError(f"the physics has no field {name!r} (mujoco.MjData has none); the task sees {have}")
-        raise AttributeError(
-            f"the task reads the physics field {name!r}, which it does not list: add it to the task's `fields` "
-            f"(read after a step and at reset; `fields_before` too where the reward reads it from the state before "
-            f"the step), e.g. fields = ({name!r},). It sees {have}"
-        )
 
 
 def check_fields(task: MujocoEnv) -> None:

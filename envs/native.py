@@ -61,8 +61,7 @@ import mujoco.batch
 import numpy as np
 from flax import struct
 
-from envs.base import MAXVAL, State
-from envs.mujoco import PhysicsView
+from envs.base import MAXVAL, PhysicsView, State
 
 #: Arena of each ``MjData`` of a persistent batch (see the module docstring).
 ARENA_BYTES = 512 * 1024

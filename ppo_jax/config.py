@@ -345,6 +345,14 @@ def _divisor_near(n: int, target: int) -> int:
     return min(divisors, key=lambda d: (abs(d - target), -d))
 
 
+def canonical_task(env: str) -> str:
+    """The registered task that ``env`` names (``envs.canonical``: a name, a Gymnasium id such as
+    ``Walker2d-v5``, or a task's path); raises ``ValueError`` naming the closest for unknown ones."""
+    import envs
+
+    return envs.canonical(env)
+
+
 def _canonical_task(c: TrainConfig) -> None:
     """``env`` as the registered task's name where it is a Gymnasium id of one (``Walker2d-v5``
     becomes ``walker2d``), so that the run's config.json, presets and logs name the task one way;

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ppo_jax.config import TrainConfig
+from ppo_jax.config import TrainConfig, canonical_task
 
 _SMALL_BATCH: dict[str, Any] = dict(
     num_envs=16,
@@ -249,9 +249,7 @@ def choose_layout(env: str, algo: str, platform: str, backend: str = "auto") -> 
     platform is ``platform`` (``jax.default_backend()``) and physics ``backend`` is asked
     for: ``parallel`` on an accelerator with MJX (thousands of envs per update is what it
     runs well), ``cpu`` otherwise (a CPU, the native backend, or no parallel preset)."""
-    import envs
-
-    env = envs.canonical(env)
+    env = canonical_task(env)
     if env not in PARALLEL_PRESETS.get(algo, {}):
         return "cpu", f"{algo} has no parallel preset for {env}"
     if platform == "cpu":
@@ -268,9 +266,7 @@ def preset(env: str, algo: str = "ppo", layout: str = "cpu", **overrides: Any) -
     A task without a ``cpu`` preset gets the algorithm's defaults; ``parallel`` where
     there is none, an unknown layout and an unknown algorithm are refused (``ValueError``).
     """
-    import envs
-
-    env = envs.canonical(env)
+    env = canonical_task(env)
     if layout == "parallel":
         if env not in PARALLEL_PRESETS.get(algo, {}):
             have = ", ".join(f"{a} on {e}" for a, t in PARALLEL_PRESETS.items() for e in t)

@@ -24,7 +24,11 @@ def test_indivisible_batch_names_fields_and_a_fix():
         ("learning_rate", -1.0, "learning_rate=-1.0 must be > 0"),
         ("target_kl", 0.0, "target_kl=0.0 must be > 0"),
         ("policy_hidden", (64, 0), "policy_hidden=.* must be positive layer widths"),
-        ("env", "walker", "env='walker' is not a task; available: .*halfcheetah"),
+        (
+            "env",
+            "walker",
+            "env='walker': unknown task 'walker'; did you mean 'walker2d'.*The tasks are ant, halfcheetah",
+        ),
         ("env_kwargs", {"bogus": 1}, "task 'pointmass' has no option bogus"),
     ],
 )
