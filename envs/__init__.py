@@ -3,8 +3,10 @@
 >>> import envs
 >>> env = envs.make("hopper", ctrl_cost_weight=1e-3)                # MJX physics (any device)
 >>> env = envs.make("hopper", backend="native")                      # MuJoCo's C engine (CPU)
->>> envs.names()
-('halfcheetah', 'hopper', 'humanoid', 'humanoidstandup', 'pointmass', 'reacher')
+>>> envs.make("Walker2d-v5", backend="native")                     # a Gymnasium id names its task
+>>> envs.make("examples/puck.py:Puck")                               # a task of one's own, by its path
+>>> envs.names()[:4]
+('ant', 'halfcheetah', 'hopper', 'humanoid')
 """
 
 from __future__ import annotations

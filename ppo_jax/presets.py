@@ -125,8 +125,19 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     # HalfCheetah's wide layout (64 envs x 64 steps, 10 epochs of 1024-sample minibatches),
     # rewards normalised, the learning rate annealed.
     "ant": dict(_WIDE_CHEAP, total_timesteps=2_000_000, anneal_lr=True),
-    # RL Zoo's Swimmer setting that matters, gamma 0.9999 (the reward is a slow drift forward).
-    "swimmer": dict(_WIDE_CHEAP, total_timesteps=1_000_000, gamma=0.9999),
+    # RL Zoo's Swimmer settings (gamma 0.9999: the reward is a slow drift forward; lambda 0.98,
+    # lr 6e-4, 10 epochs of 256-sample minibatches of a 4096-step rollout, rewards normalised),
+    # the rollout as 16 envs x 256 steps where RL Zoo's is 4 x 1024.
+    "swimmer": dict(
+        _WIDE_CHEAP,
+        total_timesteps=1_000_000,
+        num_envs=16,
+        unroll_length=256,
+        num_minibatches=16,
+        learning_rate=6e-4,
+        gamma=0.9999,
+        gae_lambda=0.98,
+    ),
     "pusher": dict(_WIDE_CHEAP, total_timesteps=1_000_000),
     "inverted_pendulum": dict(_WIDE_CHEAP, total_timesteps=300_000),
     "inverted_double_pendulum": dict(_WIDE_CHEAP, total_timesteps=1_000_000),

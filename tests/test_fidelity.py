@@ -161,12 +161,14 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
         "obs/cvel": 2e-4,  # 8.7e-5
         "obs/qfrc_actuator": 1e-6,  # 5.7e-8: gear * ctrl
         "obs/cfrc_ext": 3e-3,  # 1.7e-3: the unconverged contact forces
-        "reward": 5e-4,  # 3.2e-4, from reward_forward
-        "reward_forward": 2e-3,  # 1.4e-3: the center of mass's velocity, cvel's errors
+        "reward": 4e-4,  # 1.8e-4, from reward_contact and reward_forward
+        # 1.4e-4; 1.4e-3 while MJX started from xipos at the state's qpos instead of Gymnasium's
+        # (from the previous step's last substep: ``collect_transitions(fields=...)``)
+        "reward_forward": 3e-4,
         "reward_ctrl": 1e-6,  # 2.1e-8
         "reward_contact": 2e-4,  # 1.2e-4, from cfrc_ext
         "reward_survive": 1e-6,  # 0
-        "info": 2e-3,  # 1.2e-3, x_velocity (y_velocity 8.7e-4)
+        "info": 5e-4,  # 2.6e-4, y_velocity
     },
     # All samples but ONE_STEP_OUTLIERS. The worst values in the comments were measured with
     # Newton 4 / 8; with the default 10 / 20 the same tolerances hold for all but 5 samples
@@ -187,7 +189,7 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
 }
 #: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
 #: module docstring), per compared quantity, and the tolerance that holds for them.
-ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6, "ant": 40}
+ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6, "ant": 16}
 #: HalfCheetah: mujoco 4.0.1's draw of states (constraints.txt) has none over its tolerances;
 #: mujoco 4.1.0 rounds its last bits otherwise, so the chaotic native rollout draws other states,
 #: one of them a contact where 1e-6 perturbations move native by 2.9e-3: obs 3.4e-4 there (MJX
@@ -195,6 +197,9 @@ ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6, "ant": 40}
 #: quantity over, the worst 4.7e-4 (obs) and 1.4e-4 (reward).
 #: HumanoidStandup: at Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203
 #: (cfrc_ext), 0.0186 (qvel); at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
+#: Ant (elliptic cones on both, Newton 10 / 20): 14 samples over its tolerances on the observation
+#: (qvel where a foot's contact switches on within the step), one (42) on the reward; the worst
+#: 0.045 (obs), 0.025 (reward). With the file's pyramidal cones, 1.39 and 0.16 (conftest.MJX_OPTIONS).
 ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05, "ant": 0.06}
 
 #: Open-loop tolerances, on batch-size episodes from native reset states: the reset
@@ -225,7 +230,13 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
         "return_50": 8e-5,  # 3.9e-5
         "mean_return_50": 1e-5,  # 4.1e-6
     },
-    "ant": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
+    # All episodes but OPEN_LOOP_OUTLIERS (see there).
+    "ant": {
+        "reset_obs": 1e-6,  # 2.9e-8
+        "return_10": 1e-3,
+        "return_50": 1.5,  # chaos, as HalfCheetah's
+        "mean_return_50": 0.1,  # 0.064; Gymnasium against itself from states perturbed by 1e-6: 0.028
+    },
     "swimmer": {
         "reset_obs": 1e-6,  # 3.5e-9
         "return_10": 3e-6,  # 1.3e-6
@@ -248,6 +259,15 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
         "mean_return_50": 2e-4,  # 5.3e-5 (4.3e-4 at Newton 4 / 8)
     },
 }
+
+
+#: Ant: episodes whose termination step, and whose returns, may differ (within OPEN_LOOP_OUTLIER_TOL).
+#: Its random actions (gear 150) make the feet hit the floor hard and the torso leave the
+#: healthy z range within 13-50 steps; where a contact switches on, one step differs by up to
+#: 0.045 (ONE_STEP_OUTLIERS), and the bounces amplify it: 19 of 64 episodes end at another step
+#: (Gymnasium against itself from states perturbed by 1e-6: 3 of 64).
+OPEN_LOOP_OUTLIERS = {"ant": 24}
+OPEN_LOOP_OUTLIER_TOL = {"ant": 20.0}  # 12.7 (return_50), 0.135 (return_10)
 
 
 def native_env(task) -> gymnasium.Env:
@@ -371,8 +391,9 @@ def test_open_loop_return_matches_native(name, compiled_task):
     failures: list[str] = []
     check_close("reset obs", obs0, np.stack(reset_obs), tol["reset_obs"], failures)
     mismatched = np.flatnonzero(length != ref_length)
-    print(f"episode lengths: native {np.unique(ref_length).tolist()}, {mismatched.size} mismatches")
-    if mismatched.size:
+    allowed = OPEN_LOOP_OUTLIERS.get(name, 0)
+    print(f"episode lengths: native {np.unique(ref_length).tolist()}, {mismatched.size} mismatches (at most {allowed})")
+    if mismatched.size > allowed:
         failures.append(
             f"termination step differs at {mismatched.tolist()}: {length[mismatched]} != {ref_length[mismatched]}"
         )
@@ -380,8 +401,9 @@ def test_open_loop_return_matches_native(name, compiled_task):
     print(
         f"50-step returns: native mean {ref_returns.mean():.5g}, |mjx - native| max {np.abs(returns - ref_returns).max():.3g}"
     )
-    check_close("return_10", rewards[:10].sum(0), ref_rewards[:10].sum(0), tol["return_10"], failures)
-    check_close("return_50", returns, ref_returns, tol["return_50"], failures)
+    outliers = dict(outliers=allowed, outlier_tol=OPEN_LOOP_OUTLIER_TOL.get(name))
+    check_close("return_10", rewards[:10].sum(0), ref_rewards[:10].sum(0), tol["return_10"], failures, **outliers)
+    check_close("return_50", returns, ref_returns, tol["return_50"], failures, **outliers)
     check_close("mean_return_50", returns.mean(), ref_returns.mean(), tol["mean_return_50"], failures)
     assert not failures, "\n".join(failures)
     assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"

@@ -30,6 +30,8 @@ from envs.reference import make_native
 TASKS = list(envs.GYMNASIUM_IDS)
 SAMPLES = 64
 STRIDE = 3
+#: Tasks whose samples include terminating steps (the Ant's random actions rarely tip it over).
+TERMINATING = ("hopper", "walker2d", "inverted_pendulum", "inverted_double_pendulum", "humanoid")
 
 
 def _state(task, physics: NativeState, n: int) -> State:
@@ -109,7 +111,7 @@ def test_one_step_equals_gymnasium_bit_for_bit(name, native_tasks):
     rows, _ = NativeState(out.physics.integration, out.physics.before).numbers()
     np.testing.assert_array_equal(rows, np.stack(after), err_msg="the float64 state after the step")
     assert not out.truncated.any() and not out.metrics["physics_resets"].any()
-    if name == "hopper":
+    if name in TERMINATING:
         assert out.terminated.any(), "the samples include terminating steps"
 
 

@@ -3,11 +3,13 @@ pendulums): each one's policy is scored in Gymnasium as our native task plays it
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import NATIVE_TINY, needs_gl
+from conftest import NATIVE_TINY, cli, needs_gl
 
 import envs
 import ppo_jax
@@ -63,13 +65,15 @@ def test_gymnasium_scores_the_policy_as_our_task_plays_it(name, tiny_run):
     assert score.env_id == envs.gymnasium_id(name) and score.backend == "gymnasium"
     env = make_gymnasium_env(run.config)
     task = envs.make(name, backend="native")
+    starts = []
     for i in range(2):
         env.reset(seed=5 + i)
+        starts.append(env.unwrapped.data.qpos.copy())
         ours, length = play_native(task, run.policy, env.unwrapped.data, run.config.episode_length)
         assert length == score.lengths[i]
         np.testing.assert_allclose(ours, score.returns[i], rtol=1e-5, atol=1e-4)
     env.close()
-    assert len(set(score.returns.tolist())) == 2, "the two reset seeds start different episodes"
+    assert not np.array_equal(*starts), "the two reset seeds start different episodes"
 
 
 @needs_gl
@@ -77,6 +81,20 @@ def test_gymnasium_scores_the_policy_as_our_task_plays_it(name, tiny_run):
 def test_each_task_renders_the_robot_moving(name, tiny_run):
     frames = video.render_frames(tiny_run(name), width=96, height=72, max_steps=6)
     assert frames.shape[1:] == (72, 96, 3) and 2 <= len(frames) <= 7  # the reset's frame, then one per step
-    assert frames.reshape(len(frames), -1).std(axis=1).min() > 10  # the scene, not a blank image
+    assert min(len(np.unique(f.reshape(-1, 3), axis=0)) for f in frames) > 20  # the scene, not a blank image
     change = np.abs(np.diff(frames.astype(np.int16), axis=0)).mean(axis=(1, 2, 3))
     assert change.max() > 0, change  # the picture changes as the robot moves
+
+
+def test_the_command_line_trains_a_task_by_its_gymnasium_id(tmp_path, subprocess_env):
+    args = ["--env", "InvertedPendulum-v5", "--backend", "native", "--output-dir", str(tmp_path), "--run-name", "ip"]
+    for k, v in NATIVE_TINY.items():
+        if k not in ("backend", "progress"):
+            args += [f"--{k.replace('_', '-')}", str(v)]
+    out = cli([*args, "--no-progress"], subprocess_env)
+    assert out.returncode == 0, out.stderr
+    config = json.loads((tmp_path / "ip" / "config.json").read_text())
+    assert config["env"] == "inverted_pendulum"  # the run names the task one way
+    assert config["num_envs"] == NATIVE_TINY["num_envs"]  # the flags override the task's preset
+    score = ppo_jax.evaluate(tmp_path / "ip", episodes=1)
+    assert score.env_id == "InvertedPendulum-v5" and 1 <= score.lengths[0] <= NATIVE_TINY["episode_length"]
