@@ -124,7 +124,7 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     ),
     # HalfCheetah's wide layout (64 envs x 64 steps, 10 epochs of 1024-sample minibatches),
     # rewards normalised, the learning rate annealed.
-    "ant": dict(_WIDE_CHEAP, total_timesteps=2_000_000, anneal_lr=True),
+    "ant": dict(_WIDE_CHEAP, total_timesteps=1_000_000, anneal_lr=True),
     # RL Zoo's Swimmer settings (gamma 0.9999: the reward is a slow drift forward; lambda 0.98,
     # lr 6e-4, 10 epochs of 256-sample minibatches of a 4096-step rollout, rewards normalised),
     # the rollout as 16 envs x 256 steps where RL Zoo's is 4 x 1024.

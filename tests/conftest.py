@@ -46,7 +46,7 @@ MJX_BATCH: dict[str, int] = {
     "ant": 64,
     "swimmer": 128,
     "reacher": 128,
-    "pusher": 128,
+    "pusher": 16,  # MJX steps Pusher's model ~100x slower than Hopper's on a CPU (docs/TASKS.md)
     "inverted_pendulum": 128,
     "inverted_double_pendulum": 128,
     "humanoid": 32,

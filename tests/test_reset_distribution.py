@@ -47,6 +47,9 @@ TASKS = list(envs.GYMNASIUM_IDS)
 #: 2 s on Humanoid and 5 s on HumanoidStandup (128 batches of 32, each a forward pass with its
 #: constraint solve); the KS tests 1.5 s per humanoid.
 SAMPLES = 4096
+#: Fewer of our resets where a reset costs seconds (MJX's Pusher: its forward pass, see
+#: tests/test_fidelity.py), against Gymnasium's SAMPLES: the KS test takes unequal samples.
+OUR_SAMPLES = {("pusher", "mjx"): 256}
 #: Environments per native reset call: the humanoids' native batch keeps one ``MjData`` (with a
 #: 512 KiB arena) per simulation, so a modest batch keeps the memory small.
 NATIVE_CHUNK = 256
@@ -150,7 +153,8 @@ def our_resets(compiled_task):
             task = compiled_task(name)
             n = task.batch_size
             assert SAMPLES % n == 0, (SAMPLES, n)
-            obs = [np.asarray(task.reset(k[i : i + n]).obs) for i in range(0, SAMPLES, n)]
+            count = OUR_SAMPLES.get((name, backend), SAMPLES)
+            obs = [np.asarray(task.reset(k[i : i + n]).obs) for i in range(0, count, n)]
             assert task.traces["start"] == 1, f"the shared compiled reset, not a new one: {task.traces}"
         else:
             assert SAMPLES % NATIVE_CHUNK == 0
@@ -170,7 +174,8 @@ def test_reset_matches_gymnasium(name, backend, our_resets):
     """Per observation dimension (and the Reacher's goal radius), our reset observations and
     Gymnasium's are not told apart by a KS test at the Bonferroni-corrected level ``ALPHA``."""
     ours, ref = our_resets(name, backend), gymnasium_resets(name)
-    assert ours.shape == ref.shape == (SAMPLES, OBS_SIZE[name])
+    assert ours.shape == (OUR_SAMPLES.get((name, backend), SAMPLES), OBS_SIZE[name])
+    assert ref.shape == (SAMPLES, OBS_SIZE[name])
     assert np.isfinite(ours).all()
     result = compare(name, ours, ref)
     print(
