@@ -248,8 +248,18 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
         "return_50": 3e-5,  # 1.6e-5
         "mean_return_50": 4e-6,  # 2e-6
     },
-    "inverted_pendulum": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
-    "inverted_double_pendulum": {"reset_obs": 1.0, "return_10": 1.0, "return_50": 10.0, "mean_return_50": 1.0},
+    "inverted_pendulum": {
+        "reset_obs": 1e-6,  # 4.6e-10
+        "return_10": 1e-6,  # 0: 1 per step until the same termination step (3-24)
+        "return_50": 1e-6,  # 0
+        "mean_return_50": 1e-6,  # 0
+    },
+    "inverted_double_pendulum": {
+        "reset_obs": 1e-6,  # 1.5e-8
+        "return_10": 1e-6,  # 1.8e-7
+        "return_50": 1e-6,  # 1.8e-7 (the episodes end within 4-11 steps)
+        "mean_return_50": 1e-6,  # 1.6e-8
+    },
     "humanoid": {
         "reset_obs": 2e-6,  # 8.1e-7, cinert and cvel
         "return_10": 2e-5,  # 7.0e-6
