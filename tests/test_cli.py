@@ -39,7 +39,7 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
 @pytest.mark.parametrize(
     "args,pattern",
     [
-        (["--env", "nosuchtask"], "available: .*halfcheetah"),
+        (["--env", "nosuchtask"], "unknown task .nosuchtask.. The tasks are .*halfcheetah"),
         (
             ["--env", "pointmass", "--num-envs", "10", "--unroll-length", "3", "--num-minibatches", "4"],
             "not divisible by num_minibatches=4; try",
