@@ -145,7 +145,7 @@ def test_eval_wrapper_truncates_without_reset():
 
 
 def test_registry_errors_list_what_exists():
-    with pytest.raises(ValueError, match="available tasks: .*halfcheetah.*pointmass"):
+    with pytest.raises(ValueError, match="unknown task 'no-such-task'. The tasks are .*halfcheetah.*pointmass"):
         envs.make("no-such-task")
     with pytest.raises(ValueError, match="has no option bogus; its options are: dt"):
         envs.make("pointmass", bogus=1)
