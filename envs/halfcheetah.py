@@ -15,7 +15,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs.mujoco import MujocoEnv
 
@@ -44,12 +43,7 @@ class HalfCheetah(MujocoEnv):
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
     def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        key_qpos, key_qvel = jax.random.split(key)
-        scale = self._reset_noise_scale
-        nq, nv = self.mj_model.nq, self.mj_model.nv
-        qpos = self.init_qpos.astype(np.float32) + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel.astype(np.float32) + scale * jax.random.normal(key_qvel, (nv,), jnp.float32)
-        return qpos, qvel
+        return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
     def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])

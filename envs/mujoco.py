@@ -254,12 +254,17 @@ class MujocoEnv(Env):
 
     # ---- helpers for the definitions
 
-    def _uniform_noise(self, key: jax.Array, scale: float) -> tuple[jax.Array, jax.Array]:
-        """``init_qpos`` and ``init_qvel`` plus independent uniform noise on ``[-scale, scale]``."""
+    def _uniform_noise(self, key: jax.Array, scale: float, qvel_normal: bool = False) -> tuple[jax.Array, jax.Array]:
+        """``init_qpos`` and ``init_qvel`` plus independent noise: uniform on ``[-scale, scale]``
+        on qpos, and on qvel too, or ``scale`` times a standard normal where ``qvel_normal``
+        (Gymnasium's HalfCheetah, Ant and InvertedDoublePendulum)."""
         key_qpos, key_qvel = jax.random.split(key)
         nq, nv = self.mj_model.nq, self.mj_model.nv
         qpos = self.init_qpos.astype(np.float32) + jax.random.uniform(key_qpos, (nq,), jnp.float32, -scale, scale)
-        qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
+        if qvel_normal:
+            qvel = self.init_qvel.astype(np.float32) + scale * jax.random.normal(key_qvel, (nv,), jnp.float32)
+        else:
+            qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
         return qpos, qvel
 
     def _body_id(self, name: str) -> int:
