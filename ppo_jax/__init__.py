@@ -95,7 +95,7 @@ from ppo_jax import algos  # noqa: E402
 from ppo_jax.algos.base import Hyperparams  # noqa: E402
 from ppo_jax.config import TrainConfig  # noqa: E402
 from ppo_jax.core import gae, losses  # noqa: E402
-from ppo_jax.core.trainer import Trainer, TrainState, make_train  # noqa: E402
+from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys  # noqa: E402
 from ppo_jax.host.checkpoint import CheckpointError  # noqa: E402
 from ppo_jax.host.loop import TrainingDiverged  # noqa: E402
 from ppo_jax.host.result import TrainResult, load  # noqa: E402
@@ -120,6 +120,7 @@ __all__ = [
     "load",
     "losses",
     "make_train",
+    "run_keys",
     "plot",
     "compare",
     "preset",

@@ -126,11 +126,10 @@ import ppo_jax  # first: sets XLA_FLAGS (one host device per core) and PJRT_NPRO
 
 # isort: split
 
-import jax
 
 import envs
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.trainer import make_train, resolve_devices
+from ppo_jax.core.trainer import make_train, resolve_devices, run_keys
 
 sys.path.insert(0, str(Path(__file__).parent))  # the modules beside this script, also when it is imported by path
 from bench_phases import (  # noqa: E402
@@ -286,7 +285,7 @@ def measure(
     trainer = make_train(cfg, task, max_vmap=num_envs if memory else None)
     build_s = time.perf_counter() - t0
     n_dev = len(trainer.devices)
-    key = jax.random.PRNGKey(cfg.seed)
+    key = run_keys(cfg.seed)[0]  # the init key of the run --seed trains
     calls = iterations * cfg.iterations_per_chunk  # the env steps of the trainer's timed part
     row: Row = {
         "backend": backend,

@@ -190,7 +190,7 @@ def run_ppo_jax(run: Run, seed: int, overrides: dict[str, Any], cache: bool, bac
 
     cfg = ppo_jax.preset(run.task, output_dir=None, progress=False, seed=seed, **{"backend": backend, **overrides})
     trainer = ppo_jax.make_train(cfg)
-    state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(cfg.seed)))
+    state = trainer.place(jax.jit(trainer.init)(ppo_jax.run_keys(cfg.seed)[0]))
     chunk = trainer.compile_chunk(state)
     if run.score(0, deterministic_policy(trainer, state)):
         return

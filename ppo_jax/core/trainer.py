@@ -116,6 +116,15 @@ class Trainer:
 AXIS = "envs"
 
 
+def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """``(init_key, eval_key)`` of the run with ``seed``: the one place a seed becomes keys.
+    ``init_key`` starts :attr:`Trainer.init` (parameters, env resets, the training stream),
+    ``eval_key`` the evaluations. Every tool that says "seed S" (the loop, sweeps, scripts,
+    the notebook) derives its keys here, so its seed S is the run ``--seed S`` trains."""
+    init_key, eval_key = jax.random.split(jax.random.PRNGKey(seed))
+    return init_key, eval_key
+
+
 def device_mesh(devices: tuple[Any, ...]) -> Mesh:
     """The one-axis mesh of ``devices`` along :data:`AXIS`."""
     return Mesh(np.array(devices), (AXIS,))

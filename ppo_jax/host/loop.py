@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.trainer import Trainer, TrainState
+from ppo_jax.core.trainer import Trainer, TrainState, run_keys
 from ppo_jax.host import distributed
 from ppo_jax.host.checkpoint import Checkpointer
 from ppo_jax.host.logs import (
@@ -185,7 +185,7 @@ def _start(
         if step is not None:
             states.append(checkpointers[i].restore(trainer.state_shape, step))
         else:
-            states.append(init(jax.random.split(jax.random.PRNGKey(r.config.seed))[0]))
+            states.append(init(run_keys(r.config.seed)[0]))
     return program.assemble(states, [r.config for r in runs]), start, diverged
 
 
@@ -305,7 +305,7 @@ def _prepare(
             writable(r.run_dir, "run directory")
             launchless = r.config.replace(**dict.fromkeys(distributed.LAUNCH_FIELDS))
             (r.run_dir / "config.json").write_text(launchless.to_json())
-    compiled = program.compile(state, [jax.random.split(jax.random.PRNGKey(r.config.seed))[1] for r in runs])
+    compiled = program.compile(state, [run_keys(r.config.seed)[1] for r in runs])
     log(compiled.message)
     return checkpointers, state, start, diverged, compiled
 
