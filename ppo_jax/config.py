@@ -205,6 +205,10 @@ class TrainConfig:
     """Run directory name; default ``{env}_s{seed}_{time}``."""
     resume: str | None = None
     """Run directory to continue from its latest checkpoint."""
+    restart: bool = False
+    """With ``resume``: start that run again from iteration 0 when it has no checkpoint to
+    continue from (without it such a resume is refused); its old files are kept in
+    ``RUN/previous-<time>/``."""
     progress: bool = True
     """Show a progress bar."""
     wandb: bool = False
@@ -310,6 +314,7 @@ def _algorithm_settings() -> dict[str, dict[str, Any]]:
     """``{algo: {field: default}}``: the settings each algorithm reads whose default is its own."""
     from ppo_jax import algos
 
+    "restart",
     return {name: algos.get(name).SETTINGS for name in algos.names()}
 
 
@@ -410,6 +415,9 @@ def _validate(c: TrainConfig) -> None:
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
     need(
+    need(
+        not c.restart or c.resume is not None, "restart=True starts a resumed run again; pass it with --resume RUN_DIR"
+    )
         c.checkpoint_minutes >= 0 and math.isfinite(c.checkpoint_minutes),
         f"checkpoint_minutes={c.checkpoint_minutes!r} must be >= 0 (0: no time-based checkpoints), e.g. 10",
     )

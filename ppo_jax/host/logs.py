@@ -5,9 +5,11 @@ progress bar."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import secrets
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -15,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ppo_jax.config import TrainConfig
+from ppo_jax.host.files import write_atomic
 
 
 def start_wandb(cfg: TrainConfig, run_dir: Path) -> Any:
@@ -24,7 +27,7 @@ def start_wandb(cfg: TrainConfig, run_dir: Path) -> Any:
 
     id_file = run_dir / "wandb_id"
     run_id = id_file.read_text().strip() if id_file.exists() else secrets.token_hex(4)
-    id_file.write_text(run_id)
+    write_atomic(id_file, run_id)
     return wandb.init(
         project=cfg.wandb_project,
         name=run_dir.name,
@@ -49,20 +52,28 @@ def check_wandb(cfg: TrainConfig) -> None:
 
 class MetricsLog:
     """``metrics.csv`` (one row per iteration), TensorBoard events and, with ``cfg.wandb``,
-    Weights & Biases."""
+    Weights & Biases.
+
+    ``metrics.csv`` is only ever appended to. A fresh run's file starts as its header; a
+    resumed run's keeps every row up to the checkpoint it resumed from: rows past it (the
+    iterations the interrupted process trained after its last save, or a row it was
+    cut off in) are dropped by writing the kept rows to a new file that replaces the old
+    one atomically (:func:`ppo_jax.host.files.write_atomic`), so a crash at any moment
+    leaves either file whole.
+    """
 
     def __init__(self, run_dir: Path, columns: list[str], resume_iteration: int | None, cfg: TrainConfig):
         self.path = run_dir / "metrics.csv"
         self.columns = columns
-        rows: list[dict[str, str]] = []
         if resume_iteration is not None and self.path.exists():
-            with self.path.open() as f:  # keep the rows up to the checkpoint, drop any after it
-                rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= resume_iteration]
-        self._file = self.path.open("w", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
-        self._writer.writeheader()
-        self._writer.writerows(rows)
-        self._file.flush()
+            header, rows = read_rows(self.path)
+            kept = [r for r in rows if int(float(r["iteration"])) <= resume_iteration]
+            if header != columns or len(kept) != len(rows) or not _ends_with_newline(self.path):
+                write_atomic(self.path, _csv_text(columns, kept))
+        else:
+            write_atomic(self.path, _csv_text(columns, []))
+        self._file = self.path.open("a", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
         from tensorboardX import SummaryWriter
 
         self._tb = SummaryWriter(str(run_dir / "tb"))
@@ -90,13 +101,89 @@ class MetricsLog:
             self._wandb.finish()
 
 
+class MetricsError(ValueError):
+    """A ``metrics.csv`` that cannot be read: the message names the file and the line."""
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(0, 2)
+        if f.tell() == 0:
+            return True
+        f.seek(-1, 2)
+        return f.read(1) == b"\n"
+
+
+def _csv_text(columns: list[str], rows: list[dict[str, str]]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=columns, extrasaction="ignore", restval="", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
+
+
+def read_rows(path: str | Path) -> tuple[list[str], list[dict[str, str]]]:
+    """``(header, rows)`` of a ``metrics.csv``, every value checked to be a number (or empty).
+
+    A cut last row (what a process killed while appending it leaves: too few fields, or a
+    last number cut short with no line end) is skipped with a warning naming the file and
+    the line; any other bad row raises :class:`MetricsError` naming them.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise MetricsError(f"cannot read {path}: {getattr(err, 'strerror', None) or err}") from err
+    lines = text.splitlines()
+    if not lines:
+        raise MetricsError(f"{path} is empty (not even its header): the run wrote no metrics")
+    header = next(csv.reader([lines[0]]))
+    if "iteration" not in header or "env_steps" not in header:
+        raise MetricsError(f"{path} line 1 is not a metrics header (no 'iteration' and 'env_steps' columns)")
+    cut_off = not text.endswith("\n")
+    rows = []
+    for n, line in enumerate(lines[1:], start=2):
+        last = n == len(lines)
+        fields = next(csv.reader([line]), [])
+        problem = _row_problem(header, fields)
+        if problem is None and last and cut_off:
+            problem = "it has no line end"
+        if problem is None:
+            rows.append(dict(zip(header, fields, strict=True)))
+        elif last and (cut_off or len(fields) < len(header)):
+            warnings.warn(
+                f"{path} line {n} is cut short ({problem}): a process stopped while writing it; it is skipped",
+                stacklevel=2,
+            )
+        else:
+            raise MetricsError(
+                f"{path} line {n}: {problem}; the file is damaged (repair or delete that line to read the run)"
+            )
+    return header, rows
+
+
+def _row_problem(header: list[str], fields: list[str]) -> str | None:
+    if len(fields) != len(header):
+        return f"{len(fields)} fields where the header has {len(header)}"
+    for name, value in zip(header, fields, strict=True):
+        if value == "" and name in ("iteration", "env_steps"):
+            return f"{name} is empty"
+        if value == "":
+            continue
+        try:
+            float(value)
+        except ValueError:
+            return f"{name}={value!r} is not a number"
+    return None
+
+
 def read_metrics(run_dir: str | Path) -> dict[str, np.ndarray]:
-    """Reads ``metrics.csv`` into float arrays (missing values as NaN)."""
-    with (Path(run_dir) / "metrics.csv").open() as f:
-        rows = list(csv.DictReader(f))
+    """Reads ``metrics.csv`` into float arrays (missing values as NaN); see :func:`read_rows`
+    for a damaged file."""
+    header, rows = read_rows(Path(run_dir) / "metrics.csv")
     if not rows:
         return {}
-    return {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
+    return {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in header}
 
 
 #: The evaluation's columns of ``metrics.csv`` (NaN in rows without an evaluation).

@@ -27,6 +27,7 @@ from ppo_jax.config import TrainConfig
 from ppo_jax.core.trainer import Trainer, TrainState, run_keys
 from ppo_jax.host import distributed
 from ppo_jax.host.checkpoint import Checkpointer
+from ppo_jax.host.files import write_atomic
 from ppo_jax.host.logs import (
     EVAL_COLUMNS,
     History,
@@ -37,7 +38,7 @@ from ppo_jax.host.logs import (
     read_metrics,
 )
 from ppo_jax.host.result import TrainResult, result
-from ppo_jax.host.rundir import device_change, writable
+from ppo_jax.host.rundir import device_change, no_checkpoint_message, writable
 from ppo_jax.host.signals import Interrupted, Signals
 
 #: Marks a run directory whose run diverged in a sweep (its text says where).
@@ -172,12 +173,10 @@ def _start(
             diverged[i] = marker.read_text().strip() if marker is not None and marker.exists() else None
         steps = [c.latest_step() for c in checkpointers]
         alive = [s for s, bad in zip(steps, diverged, strict=True) if not bad]
-        if alive and all(s is not None for s in alive):
-            start = min(alive)
-        else:
-            log(
-                f"no checkpoint to resume from in {runs[0].run_dir if k == 1 else 'every run'}: starting at iteration 0"
-            )
+        missing = [r.run_dir for r, s, bad in zip(runs, steps, diverged, strict=True) if s is None and not bad]
+        if missing or not alive:  # the commands refuse this before anything is built (rundir.open_run_dir)
+            raise FileNotFoundError(no_checkpoint_message(missing[0] if missing else runs[0].run_dir))
+        start = min(alive)
     init = jax.jit(trainer.init)
     states = []
     for i, r in enumerate(runs):
@@ -239,7 +238,7 @@ class _Books:
                 run_dir = self.runs[i].run_dir
                 self.log(f"run {run_dir or i} diverged: {problem}; its last good checkpoint is kept, the others go on")
                 if run_dir is not None and self.primary:
-                    (run_dir / DIVERGED).write_text(problem + "\n")
+                    write_atomic(run_dir / DIVERGED, problem + "\n")
 
     def record(
         self, metrics: list[Metrics], first_iteration: int, wall: float, ev: list[dict[str, float]] | None
@@ -303,8 +302,8 @@ def _prepare(
     for r in runs:  # without the launch settings, which are each process's own
         if r.run_dir is not None and distributed.is_primary():
             writable(r.run_dir, "run directory")
-            launchless = r.config.replace(**dict.fromkeys(distributed.LAUNCH_FIELDS))
-            (r.run_dir / "config.json").write_text(launchless.to_json())
+            launchless = r.config.replace(restart=False, **dict.fromkeys(distributed.LAUNCH_FIELDS))
+            write_atomic(r.run_dir / "config.json", launchless.to_json())
     compiled = program.compile(state, [run_keys(r.config.seed)[1] for r in runs])
     log(compiled.message)
     return checkpointers, state, start, diverged, compiled

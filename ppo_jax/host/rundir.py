@@ -29,9 +29,29 @@ def writable(directory: Path, what: str) -> Path:
     return directory
 
 
+def task_label(env: str) -> str:
+    """The short name of task ``env`` in a directory name: the task's name, or for a user's task
+    given by its path (``dir/file.py:Class``, ``package.module:Class``) its class name."""
+    return env.rpartition(":")[2] if ":" in env else env
+
+
+def check_dir_name(name: str, what: str) -> str:
+    """``name`` if it names one directory inside its parent; raises ``ValueError`` for a path
+    (``a/b``, ``/abs``, ``..``) that would put the run outside ``--output-dir``."""
+    if not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name:
+        raise ValueError(
+            f"{what} {name!r} is not one directory name (it would put the run outside --output-dir); "
+            "choose a name without '/', e.g. --run-name my_run, and put the path in --output-dir"
+        )
+    return name
+
+
 def new_run_dir(cfg: TrainConfig) -> Path:
+    if cfg.run_name is not None:
+        check_dir_name(cfg.run_name, "--run-name")
     # Process 0's clock names the run for every process.
-    name = cfg.run_name or distributed.broadcast_str(f"{cfg.env}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}")
+    default = f"{task_label(cfg.env)}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+    name = cfg.run_name or distributed.broadcast_str(default)
     run_dir = Path(cfg.output_dir) / name
     held = run_dir.is_dir() and any(run_dir.iterdir())
     distributed.barrier("ppo_jax: run directory checked")  # by every process before any writes to it
@@ -77,7 +97,65 @@ def open_run_dir(cfg: TrainConfig) -> tuple[Path | None, TrainConfig | None]:
         )
     saved = TrainConfig.load(resume_dir / "config.json")
     check_resumable(saved, cfg)
-    return writable(resume_dir, "resumed run directory"), saved
+    writable(resume_dir, "resumed run directory")
+    if not checkpoint_steps(resume_dir / "checkpoints"):
+        if not cfg.restart:
+            raise FileNotFoundError(no_checkpoint_message(resume_dir))
+        if distributed.is_primary():
+            start_over(resume_dir)
+        distributed.barrier("ppo_jax: restarted run directory cleared")
+        return resume_dir, None
+    return resume_dir, saved
+
+
+def checkpoint_steps(directory: Path) -> list[int]:
+    """The committed checkpoints under ``directory`` (orbax names a step's directory by its
+    bare number only once its write is complete), oldest first."""
+    if not directory.is_dir():
+        return []
+    return sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir())
+
+
+def no_checkpoint_message(run_dir: Path) -> str:
+    """Why ``--resume run_dir`` is refused when it has no checkpoint, and the ways on."""
+    rows = _data_rows(run_dir / "metrics.csv")
+    kept = f"its metrics.csv ({rows} rows) and config.json are kept as they are" if rows else "nothing was changed"
+    return (
+        f"--resume {run_dir}: no checkpoint to continue from (no complete step in {run_dir / 'checkpoints'}); "
+        f"{kept}. Pass --restart with --resume to train it again from iteration 0 (the old files move to "
+        f"{run_dir}/previous-<time>/), or start a new run"
+    )
+
+
+def _data_rows(path: Path) -> int:
+    try:
+        with path.open() as f:
+            return max(0, sum(1 for _ in f) - 1)
+    except OSError:
+        return 0
+
+
+#: The prefix of the folder a restarted run's earlier files are moved into.
+PREVIOUS = "previous-"
+
+
+def start_over(run_dir: Path) -> Path | None:
+    """Moves every file of ``run_dir`` (a run restarted with ``--restart``) into
+    ``run_dir/previous-<time>/``, earlier such folders excepted; returns that folder, or
+    ``None`` if there was nothing to move. Each move is a rename, so nothing is copied
+    and a crash in between leaves every file whole in one of the two places."""
+    items = [p for p in run_dir.iterdir() if not p.name.startswith(PREVIOUS) and not p.name.startswith(".ppo_jax")]
+    if not items:
+        return None
+    aside = run_dir / f"{PREVIOUS}{time.strftime('%Y%m%d-%H%M%S')}"
+    n = 1
+    while aside.exists():
+        n += 1
+        aside = run_dir / f"{PREVIOUS}{time.strftime('%Y%m%d-%H%M%S')}-{n}"
+    aside.mkdir()
+    for p in items:
+        p.rename(aside / p.name)
+    return aside
 
 
 def device_change(saved: Mapping[str, Any], now: int) -> str | None:

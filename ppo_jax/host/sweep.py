@@ -31,9 +31,17 @@ from ppo_jax.config import TRACED_FIELDS, TrainConfig
 from ppo_jax.core.evaluator import make_evaluator
 from ppo_jax.core.trainer import AXIS, Trainer, TrainState, device_mesh, make_train, resolve_backend
 from ppo_jax.host import distributed, loop
+from ppo_jax.host.files import write_atomic
 from ppo_jax.host.logs import eval_row
 from ppo_jax.host.result import TrainResult
-from ppo_jax.host.rundir import writable
+from ppo_jax.host.rundir import (
+    check_dir_name,
+    checkpoint_steps,
+    no_checkpoint_message,
+    start_over,
+    task_label,
+    writable,
+)
 
 SWEEP_FILE = "sweep.json"
 
@@ -100,8 +108,9 @@ def plan(
 
 
 def run_name(cfg: TrainConfig, swept: Sequence[str]) -> str:
-    """``{env}_{algo}_s{seed}`` and each swept setting's ``name=value``."""
-    parts = [f"{cfg.env}_{cfg.algo}_s{cfg.seed}"] + [f"{n}={getattr(cfg, n)!r}" for n in swept]
+    """``{task}_{algo}_s{seed}`` (the task's short name, :func:`~ppo_jax.host.rundir.task_label`)
+    and each swept setting's ``name=value``."""
+    parts = [f"{task_label(cfg.env)}_{cfg.algo}_s{cfg.seed}"] + [f"{n}={getattr(cfg, n)!r}" for n in swept]
     return "_".join(parts)
 
 
@@ -226,6 +235,7 @@ def sweep(
     *,
     name: str | None = None,
     resume: str | Path | None = None,
+    restart: bool = False,
     progress_fn: Callable[[int, int], None] | None = None,
     log: Callable[[str], None] = print,
 ) -> SweepResult:
@@ -235,7 +245,9 @@ def sweep(
     Writes under ``cfg.output_dir/name`` (nothing if ``cfg.output_dir`` is ``None``):
     ``sweep.json`` and a run directory per run (:func:`ppo_jax.sweep.sweep` adds the summary).
     ``resume``: a sweep directory to continue (its ``sweep.json`` gives the runs;
-    ``cfg.total_timesteps`` may be raised). ``progress_fn(env_steps, total)`` is
+    ``cfg.total_timesteps`` may be raised); a resume is refused where a run that did not
+    diverge has no checkpoint, unless ``restart`` (every run starts again from iteration 0,
+    its old files moved to ``previous-<time>/`` in its directory). ``progress_fn(env_steps, total)`` is
     called after every chunk with each run's env steps so far.
     """
     if distributed.launch_settings(cfg) and cfg.num_processes != 1:
@@ -260,8 +272,11 @@ def sweep(
         configs = [c.replace(output_dir=str(sweep_dir), run_name=n) for c, n in zip(configs, names, strict=True)]
         if resume is None:
             spec = {"base": json.loads(base.to_json()), "seeds": seeds, "values": values or {}, "runs": names}
-            (sweep_dir / SWEEP_FILE).write_text(json.dumps(spec, indent=2))
+            write_atomic(sweep_dir / SWEEP_FILE, json.dumps(spec, indent=2))
     runs = [loop.Run(c, sweep_dir / n if sweep_dir is not None else None) for c, n in zip(configs, names, strict=True)]
+    resuming = resume is not None
+    if resuming:
+        resuming = _check_resumable(runs, restart)
 
     def after_chunk(iteration: int, metrics: Any, ev: Any) -> None:
         if progress_fn is not None:
@@ -277,7 +292,7 @@ def sweep(
         program,
         runs,
         home=sweep_dir,
-        resuming=resume is not None,
+        resuming=resuming,
         on_divergence="mark",
         after_chunk=after_chunk,
         log=log,
@@ -296,11 +311,40 @@ def read_spec(sweep_dir: Path) -> dict[str, Any]:
     return json.loads((sweep_dir / SWEEP_FILE).read_text())
 
 
+def _check_resumable(runs: Sequence[loop.Run], restart: bool) -> bool:
+    """Whether a resumed sweep continues (``True``) or starts again (``False``, only with
+    ``restart``: every run's old files moved aside, :func:`~ppo_jax.host.rundir.start_over`);
+    refuses one in which a run that did not diverge has no checkpoint."""
+    bare = [
+        r.run_dir
+        for r in runs
+        if not checkpoint_steps(r.run_dir / "checkpoints") and not (r.run_dir / loop.DIVERGED).exists()
+    ]
+    if not bare:
+        return True
+    if not restart:
+        raise FileNotFoundError(
+            no_checkpoint_message(bare[0]) + f" ({len(bare)} of the sweep's {len(runs)} runs have none)"
+        )
+    for r in runs:
+        if r.run_dir.is_dir():
+            start_over(r.run_dir)
+    return False
+
+
 def _new_sweep_dir(base: TrainConfig, name: str | None) -> Path:
-    name = name or f"sweep_{base.env}_{base.algo}_{time.strftime('%Y%m%d-%H%M%S')}"
+    if name is not None:
+        check_dir_name(name, "--name")
+    name = name or f"sweep_{task_label(base.env)}_{base.algo}_{time.strftime('%Y%m%d-%H%M%S')}"
     path = Path(base.output_dir) / name
     if (path / SWEEP_FILE).exists():
         raise FileExistsError(f"sweep directory {path} already holds a sweep; pass --resume {path} to continue it")
+    held = sorted(p.parent.name for p in path.glob("*/config.json")) if path.is_dir() else []
+    if held:
+        raise FileExistsError(
+            f"directory {path} already holds runs ({', '.join(held[:3])}{', ...' if len(held) > 3 else ''}); "
+            "a new sweep needs a directory of its own: choose another --name or --output-dir"
+        )
     return writable(path, "sweep directory")
 
 
