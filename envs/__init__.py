@@ -113,15 +113,18 @@ def _key(name: str) -> str:
 def canonical(name: str) -> str:
     """The registered task that ``name`` means: a task's name, a Gymnasium id of one of our
     tasks (``"Walker2d-v5"``, any case), or a task's name spelled without its case or
-    underscores (``"InvertedPendulum"``).
+    underscores (``"InvertedPendulum"``); or a task's path (``dir/file.py:Class``,
+    ``module:Class``), returned as it is once its form is checked: nothing is read or
+    imported here (:func:`get_class` imports it, where trusted).
 
     Raises ``ValueError`` for anything else, naming the closest tasks and ids; a
     Gymnasium id of another version (``"Hopper-v4"``) is told which version is ours.
     """
     if name in _REGISTRY:
         return name
-    if ":" in name:
-        return _register_path(name)
+    if ":" in name:  # a task's path: its form is checked, nothing is imported (get_class does, if trusted)
+        _split_path(name)
+        return name
     by_id = {gym_id.lower(): task for task, gym_id in GYMNASIUM_IDS.items()}
     if name.lower() in by_id:
         return by_id[name.lower()]
@@ -136,11 +139,13 @@ def canonical(name: str) -> str:
                     f"unknown task {name!r}: the {task} task is Gymnasium's {gym_id} (its model file, rewards and "
                     f"observation), not {version}; use --env {task} or --env {gym_id}"
                 )
-    choices = {_key(n): n for n in _REGISTRY} | {_key(i): i for i in GYMNASIUM_IDS.values()}
+    # The registered names, not the paths imported in this process (a path is never misspelled into one).
+    registered = [n for n in names() if ":" not in n]
+    choices = {_key(n): n for n in registered} | {_key(i): i for i in GYMNASIUM_IDS.values()}
     close = difflib.get_close_matches(_key(name), list(choices), n=3, cutoff=0.6)
     hint = f"; did you mean {' or '.join(repr(choices[c]) for c in close)}?" if close else "."
     raise ValueError(
-        f"unknown task {name!r}{hint} The tasks are {', '.join(names())}, and the Gymnasium ids "
+        f"unknown task {name!r}{hint} The tasks are {', '.join(registered)}, and the Gymnasium ids "
         f"{', '.join(GYMNASIUM_IDS[n] for n in sorted(GYMNASIUM_IDS))} name theirs"
     )
 
@@ -148,21 +153,102 @@ def canonical(name: str) -> str:
 def register(name: str, cls: str | Callable[..., Env]) -> None:
     """Registers a task class (or its ``"module:Class"`` path) under ``name``.
 
-    A registered task can be trained by name like the built-in ones.
+    A registered task can be trained by name like the built-in ones; a path given here is
+    trusted (:func:`trust`), since the caller named it.
     """
     if name in _REGISTRY and _REGISTRY[name] != cls:
         raise ValueError(f"task {name!r} is already registered as {_REGISTRY[name]!r}")
+    if isinstance(cls, str):
+        trust(cls)
     _REGISTRY[name] = cls
 
 
-def _register_path(path: str) -> str:
-    """Registers the task class at ``path``, ``"package.module:Class"`` or ``"dir/file.py:Class"``
-    (a user's task, e.g. ``--env examples/puck.py:Puck``), under ``path`` itself, so that a run's
-    config.json names it the same way in any later process; returns ``path``."""
+class UntrustedTask(ValueError):
+    """A task path read from a file (a run's config.json, a sweep's sweep.json) that nobody in
+    this process trusted: importing it would run its code (see :func:`trust`)."""
+
+
+#: Keys (:func:`_trust_key`) of the task paths trusted in this process, and of those read
+#: from a file and not trusted. A path in neither was named by the code that uses it (a
+#: ``TrainConfig(env=...)`` or ``envs.make(path)`` of one's own), and so is trusted.
+_TRUSTED: set[str] = set()
+_DISTRUSTED: set[str] = set()
+
+_PATH_EXAMPLE = "--env my_tasks.py:MyTask or --env my_package.my_tasks:MyTask"
+
+
+def is_path(name: str) -> bool:
+    """Whether ``name`` names a task by its path (``dir/file.py:Class``, ``module:Class``)
+    rather than by a registered name."""
+    return ":" in name and name not in _REGISTRY
+
+
+def _split_path(path: str) -> tuple[str, str]:
+    """``(file or module, class name)`` of a task path, its form checked (nothing read or imported)."""
     where, _, attr = path.rpartition(":")
-    example = "--env my_tasks.py:MyTask or --env my_package.my_tasks:MyTask"
     if not where or not attr.isidentifier():
-        raise ValueError(f"task {path!r} is not a task name or a path to a task class ({example})")
+        raise ValueError(f"task {path!r} is not a task name or a path to a task class ({_PATH_EXAMPLE})")
+    return where, attr
+
+
+def _trust_key(path: str) -> str:
+    """One spelling of a task path: a file's absolute path (a relative one is relative to the
+    current directory, as when it is imported), or the module's dotted name."""
+    where, attr = _split_path(path)
+    return f"{os.path.abspath(where)}:{attr}" if where.endswith(".py") else path
+
+
+def trust(path: str) -> None:
+    """Lets the task at ``path`` (``dir/file.py:Class`` or ``module:Class``) be imported in this
+    process, although it was read from a file: a run directory that names a task of one's own
+    never imports it by itself (``ppo_jax.load(run, trust_task=True)`` and the commands'
+    ``--trust-task`` call this). A registered name needs no trust and is left as it is."""
+    if not is_path(path):
+        return
+    key = _trust_key(path)
+    _TRUSTED.add(key)
+    _DISTRUSTED.discard(key)
+
+
+def distrust(path: str) -> None:
+    """Marks a task path as read from a file (``TrainConfig.load``): until :func:`trust` is
+    called for it, finding its class raises :class:`UntrustedTask` instead of importing it.
+    A path already trusted in this process stays trusted; a registered name, and a path of
+    a wrong form (which is never imported), are left as they are."""
+    if not is_path(path):
+        return
+    try:
+        key = _trust_key(path)
+    except ValueError:
+        return
+    if key not in _TRUSTED:
+        _DISTRUSTED.add(key)
+
+
+def is_trusted(name: str) -> bool:
+    """Whether the class of ``name`` may be imported: a registered name or Gymnasium id, or a path
+    not read from a file or trusted since (:func:`trust`)."""
+    return not is_path(name) or _trust_key(name) not in _DISTRUSTED
+
+
+def require_trusted(name: str) -> None:
+    """Raises :class:`UntrustedTask`, saying what to pass, unless :func:`is_trusted`."""
+    if is_trusted(name):
+        return
+    where, _ = _split_path(name)
+    what = f"the task file {os.path.abspath(where)}" if where.endswith(".py") else f"the task module {where}"
+    raise UntrustedTask(
+        f"the run names {what} (env={name!r}), and importing it runs its code, which a run directory "
+        f"never does by itself; if you trust it, pass --env {name} (the same path) or --trust-task to import "
+        f"it (in Python: envs.trust({name!r}), or trust_task=True)"
+    )
+
+
+def _import_path(path: str) -> Callable[..., Env]:
+    """Imports the task class at ``path``, ``"package.module:Class"`` or ``"dir/file.py:Class"``
+    (a user's task, e.g. ``--env examples/puck.py:Puck``), and registers it under ``path`` itself,
+    so that a run's config.json names it the same way in any later process."""
+    where, attr = _split_path(path)
     if where.endswith(".py"):
         file = os.path.abspath(where)
         if not os.path.isfile(file):
@@ -175,6 +261,12 @@ def _register_path(path: str) -> str:
             sys.modules[key] = module
             try:
                 spec.loader.exec_module(module)
+            except Exception as err:  # the file's own error, said as such (Ctrl-C and exits pass through)
+                del sys.modules[key]
+                raise ValueError(
+                    f"task file {file} raised {type(err).__name__} while importing: {err}; fix the file "
+                    f"(python {where} shows where)"
+                ) from err
             except BaseException:
                 del sys.modules[key]
                 raise
@@ -184,7 +276,7 @@ def _register_path(path: str) -> str:
         except ModuleNotFoundError as err:
             raise ValueError(
                 f"task {path!r}: cannot import {where!r} ({err}); put its directory on PYTHONPATH, or give the "
-                f"file's path ({example})"
+                f"file's path ({_PATH_EXAMPLE})"
             ) from None
     cls = getattr(module, attr, None)
     if not (isinstance(cls, type) and issubclass(cls, Env)):
@@ -198,13 +290,18 @@ def _register_path(path: str) -> str:
             f"envs.mujoco.MujocoEnv); its task classes: {', '.join(tasks) or 'none'}"
         )
     _REGISTRY[path] = cls
-    return path
+    return cls
 
 
 def get_class(name: str) -> Callable[..., Env]:
-    """The class registered under ``name`` (or the Gymnasium id of one, :func:`canonical`);
-    raises ``ValueError`` if unknown."""
-    entry = _REGISTRY[canonical(name)]
+    """The class registered under ``name`` (or the Gymnasium id of one, :func:`canonical`), a
+    task path's imported on first use (:class:`UntrustedTask` for one read from a file and not
+    trusted, :func:`trust`); raises ``ValueError`` if unknown."""
+    name = canonical(name)
+    if name not in _REGISTRY:  # a path, of the right form
+        require_trusted(name)
+        return _import_path(name)
+    entry = _REGISTRY[name]
     if not isinstance(entry, str):
         return entry
     module, cls = entry.split(":")
@@ -219,13 +316,50 @@ def options(name: str) -> tuple[str, ...]:
     return own + tuple(getattr(cls, "physics_options", ()))
 
 
+#: What the physics options take (their constructor defaults are ``None``: the task's own).
+_PHYSICS_KINDS: dict[str, type] = {"solver": str, "iterations": int, "ls_iterations": int, "cone": str, "threads": int}
+
+
+def _option_kinds(cls: type) -> dict[str, tuple[type, Any]]:
+    """``{option: (kind, default)}`` for the options whose values must be of one kind: ``float``
+    (a number; the default is an int or float), ``int`` (a whole number) or ``str``; a
+    physics option's default is ``None``."""
+    kinds: dict[str, tuple[type, Any]] = {}
+    for p in inspect.signature(cls.__init__).parameters.values():
+        d = p.default
+        if isinstance(d, bool) or d is inspect.Parameter.empty:
+            continue
+        if isinstance(d, (int, float)):
+            kinds[p.name] = (float, d)
+        elif isinstance(d, str):
+            kinds[p.name] = (str, d)
+    for name in getattr(cls, "physics_options", ()):
+        kinds.setdefault(name, (_PHYSICS_KINDS[name], None))
+    return kinds
+
+
 def check_options(name: str, overrides: Mapping[str, Any]) -> None:
-    """Raises ``ValueError`` listing the valid options if ``overrides`` names an unknown one."""
+    """Raises ``ValueError`` listing the valid options if ``overrides`` names an unknown one, and
+    naming the option where a value is not of its kind (a word for a number, a number for a word)."""
     valid = options(name)
     unknown = sorted(set(overrides) - set(valid))
     if unknown:
         hint = " (choose the physics with backend=..., --backend on the command line)" if "backend" in unknown else ""
         raise ValueError(f"task {name!r} has no option {', '.join(unknown)}{hint}; its options are: {', '.join(valid)}")
+    kinds = _option_kinds(get_class(name))
+    for option, value in overrides.items():
+        if option not in kinds:
+            continue
+        kind, default = kinds[option]
+        if kind is str:
+            ok, what = isinstance(value, str), "a word"
+        else:
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = number and (kind is float or float(value).is_integer())
+            what = "a number" if kind is float else "a whole number"
+        if not ok:
+            was = f" (default {default!r})" if default is not None else ""
+            raise ValueError(f"task {name!r} takes {what} for option {option}{was}, not {value!r}")
 
 
 def is_mujoco(name: str) -> bool:
@@ -239,7 +373,8 @@ def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
     ``backend`` is ``"mjx"`` (MuJoCo's JAX port: any device, GPUs included),
     ``"native"`` (MuJoCo's C engine through ``mujoco.batch``: the fast one on a
     CPU, and Gymnasium's physics exactly) or ``"auto"`` (:func:`resolve_backend`); pure-JAX tasks (``pointmass``) are the
-    same on both. Raises ``ValueError`` for an unknown backend, naming the task's
+    same on both. A task path is imported here unless it was read from a file and not
+    trusted since (:class:`UntrustedTask`, :func:`trust`). Raises ``ValueError`` for an unknown backend, naming the task's
     valid options for an unknown override, and listing the tasks for an unknown name.
     """
     backend = resolve_backend(backend)[0]
@@ -251,18 +386,24 @@ def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
 __all__ = [
     "Env",
     "State",
+    "UntrustedTask",
     "BACKENDS",
     "BACKEND_CHOICES",
     "PHYSICS_OPTIONS",
     "check_backend",
     "check_options",
+    "distrust",
     "get_class",
     "is_mujoco",
+    "is_path",
+    "is_trusted",
     "make",
     "names",
     "options",
     "register",
+    "require_trusted",
     "resolve_backend",
+    "trust",
     "wrap_for_eval",
     "wrap_for_training",
 ]

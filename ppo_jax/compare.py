@@ -45,6 +45,7 @@ import numpy as np
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.host.files import write_atomic
 from ppo_jax.presets import PUBLISHED
 
 #: The tasks of the published comparison (the default ``--tasks``); any task with a Gymnasium
@@ -120,7 +121,7 @@ def _score(run_dir: Path, episodes: int) -> float | None:
         if len(saved.get("returns", [])) == episodes:
             return float(saved["mean_return"])
     report = evaluate(run_dir, episodes=episodes)
-    path.write_text(json.dumps(report.to_dict(), indent=2))
+    write_atomic(path, json.dumps(report.to_dict(), indent=2))
     return report.mean_return
 
 
@@ -312,8 +313,8 @@ def write_results(out: Path, entries: Sequence[Entry], args: CompareArgs) -> Non
                 lines.append(f"![{task}]({task}.png)")
             except (ValueError, FileNotFoundError) as err:
                 lines.append(f"({task}: no curves to draw: {err})")
-    (out / "results.md").write_text("\n".join(lines) + "\n")
-    (out / "results.json").write_text(json.dumps([dataclasses.asdict(e) for e in entries], indent=2))
+    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    write_atomic(out / "results.json", json.dumps([dataclasses.asdict(e) for e in entries], indent=2))
 
 
 def _argv(args: CompareArgs) -> list[str]:

@@ -264,8 +264,17 @@ class TrainConfig:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> TrainConfig:
+    def from_json(cls, text: str, *, trust_task: bool = False) -> TrainConfig:
+        """The config saved as ``text`` (a run's config.json, a sweep's base). A task named by its
+        path (``dir/file.py:Class``) is not imported: a saved config does not trust its task
+        (``envs.distrust``) unless ``trust_task``, or unless this process trusted that path
+        already (``envs.trust``, ``--env PATH``); the checks that need the task's class wait
+        until it is built."""
+        import envs
+
         data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ValueError(f"a config is a JSON object of settings, not {type(data).__name__} {text.strip()[:40]!r}")
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - set(known))
         if unknown:
@@ -273,11 +282,18 @@ class TrainConfig:
         for name in ("policy_hidden", "value_hidden"):
             if name in data:
                 data[name] = tuple(data[name])
+        if isinstance(data.get("env"), str):  # before the config is built: its validation must not import
+            (envs.trust if trust_task else envs.distrust)(data["env"])
         return cls(**data)
 
     @classmethod
-    def load(cls, path: str | Path) -> TrainConfig:
-        return cls.from_json(Path(path).read_text())
+    def load(cls, path: str | Path, *, trust_task: bool = False) -> TrainConfig:
+        """:meth:`from_json` of the file ``path``; raises ``ValueError`` naming the file for one
+        that is not a config (not JSON, not an object, unknown fields, values of the wrong kind)."""
+        try:
+            return cls.from_json(Path(path).read_text(), trust_task=trust_task)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{path}: {err}") from err
 
 
 #: Host-side fields: they never enter the compiled program's numbers (budget, seed of a
@@ -298,6 +314,7 @@ HOST_FIELDS = (
     "output_dir",
     "run_name",
     "resume",
+    "restart",
     "progress",
     "wandb",
     "wandb_project",
@@ -314,7 +331,6 @@ def _algorithm_settings() -> dict[str, dict[str, Any]]:
     """``{algo: {field: default}}``: the settings each algorithm reads whose default is its own."""
     from ppo_jax import algos
 
-    "restart",
     return {name: algos.get(name).SETTINGS for name in algos.names()}
 
 
@@ -377,6 +393,11 @@ def _validate(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(msg)
 
+    for f in dataclasses.fields(c):  # nan and inf pass every comparison below, or pass none
+        value = getattr(c, f.name)
+        if isinstance(value, float) and not math.isfinite(value) and not (f.name == "reward_clip" and value > 0):
+            raise ValueError(f"{f.name}={value!r} must be a finite number (reward_clip alone takes inf)")
+
     settings = _algorithm_settings()
     need(c.algo in settings, f"algo={c.algo!r} is not an algorithm; available: {', '.join(settings)}")
     own = settings[c.algo]
@@ -394,6 +415,9 @@ def _validate(c: TrainConfig) -> None:
         value = getattr(c, name)
         if name in own:
             need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
+    need(
+        not c.restart or c.resume is not None, "restart=True starts a resumed run again; pass it with --resume RUN_DIR"
+    )
     need(
         c.num_devices is None or (isinstance(c.num_devices, int) and c.num_devices >= 1),
         f"num_devices={c.num_devices!r} must be a positive integer or None (every local device)",
@@ -415,9 +439,6 @@ def _validate(c: TrainConfig) -> None:
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
     need(
-    need(
-        not c.restart or c.resume is not None, "restart=True starts a resumed run again; pass it with --resume RUN_DIR"
-    )
         c.checkpoint_minutes >= 0 and math.isfinite(c.checkpoint_minutes),
         f"checkpoint_minutes={c.checkpoint_minutes!r} must be >= 0 (0: no time-based checkpoints), e.g. 10",
     )
@@ -467,7 +488,15 @@ def _validate(c: TrainConfig) -> None:
     except ValueError as err:
         raise ValueError(f"env={c.env!r}: {err}") from None
     envs.check_backend(c.backend)
-    envs.check_options(c.env, c.env_kwargs)
+    if envs.is_trusted(c.env):  # a task read from a file is checked when it is built, once trusted
+        try:
+            envs.get_class(c.env)  # a path's file or module is found and imported here
+        except ValueError as err:
+            raise ValueError(f"env={c.env!r}: {err}") from None
+        try:
+            envs.check_options(c.env, c.env_kwargs)
+        except ValueError as err:
+            raise ValueError(f"env_kwargs {c.env_kwargs}: {err}") from None
     need(
         c.backend != "mjx" or c.env_kwargs.get("threads") is None,
         "env_kwargs threads is an option of the native backend; use --backend native (or auto on a CPU) or drop it",

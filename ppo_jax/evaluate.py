@@ -14,6 +14,10 @@ prints their returns; the scoring is unchanged (``--episodes`` episodes on
 rendered episodes use the reset seeds ``--seed, --seed+1, ...``, as the
 Gymnasium scoring does, so they are its first episodes, with the same returns.
 
+A run that names a task of one's own by its path (``--env my_tasks.py:MyTask``) is
+scored only with ``--trust-task``: the run directory is data, and importing the task
+runs its code (docs/TASKS.md).
+
 The scoring itself is :mod:`ppo_jax.tools.scoring`; this module is its command
 line, and the API function ``ppo_jax.evaluate(run, ...) -> Score``.
 """
@@ -31,6 +35,7 @@ import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.host.files import write_atomic
 from ppo_jax.tools.scoring import Score, Scorer, evaluate, make_gymnasium_env, play_gymnasium
 
 __all__ = ["EvalArgs", "Score", "Scorer", "evaluate", "main", "make_gymnasium_env", "play_gymnasium"]
@@ -60,6 +65,9 @@ class EvalArgs:
     """Video frame height in pixels."""
     video_max_steps: int | None = None
     """End each video episode after this many steps (default: at termination or the run's time limit)."""
+    trust_task: bool = False
+    """Import the task file or module the run names by its path (``dir/file.py:Class``), which runs its
+    code; without it such a run is refused (a registered task needs no trust)."""
 
 
 def _render_video(args: EvalArgs) -> Any:
@@ -70,7 +78,7 @@ def _render_video(args: EvalArgs) -> Any:
 
     gl.gl_backend()  # a MUJOCO_GL that cannot render fails here, before importing mujoco
     video.check_task(TrainConfig.load(Path(args.run_dir) / "config.json").env)  # before the slower load
-    run = load(args.run_dir)
+    run = load(args.run_dir, trust_task=args.trust_task)
     report = video.render(
         run,
         args.video,
@@ -92,16 +100,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if not (Path(args.run_dir) / "config.json").exists():
             raise FileNotFoundError(f"{args.run_dir} is not a run directory (config.json is missing)")
+        if args.json:
+            _check_output(args.json)  # before the scoring, whose report it would lose
         # The video first: a missing OpenGL backend or ffmpeg fails before the scoring runs.
         run = _render_video(args) if args.video else args.run_dir
-        report = evaluate(run, args.episodes, args.backend, args.seed)
+        report = evaluate(run, args.episodes, args.backend, args.seed, trust_task=args.trust_task)
     except (ValueError, FileNotFoundError, CheckpointError, VideoError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(report.summary())
     if args.json:
-        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2))
+        write_atomic(args.json, json.dumps(report.to_dict(), indent=2))
     return 0
+
+
+def _check_output(path: str) -> None:
+    """Raises ``ValueError`` unless ``--json PATH`` can be written: a file (new or not) in a directory."""
+    where = Path(path)
+    if where.is_dir():
+        raise ValueError(f"--json {path} is a directory; give the report's file, e.g. --json {where / 'score.json'}")
+    if not where.parent.is_dir():
+        raise ValueError(f"--json {path}: there is no directory {where.parent}; create it, or give a path in one")
 
 
 if __name__ == "__main__":

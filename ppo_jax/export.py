@@ -7,7 +7,9 @@ alone, and its description as JSON next to it (``PATH.json``). The export
 itself is :mod:`ppo_jax.tools.export` (the artefact and how to load it); this
 module is its command line, and the API function
 ``ppo_jax.export(run, path=None, platforms=("cpu", "cuda")) -> Path``
-(``ppo_jax.export.load_policy(path) -> policy(obs)``).
+(``ppo_jax.export.load_policy(path) -> policy(obs)``). A run that names a task of
+one's own by its path is exported only with ``--trust-task`` (importing the task runs
+its code; docs/TASKS.md).
 """
 
 from __future__ import annotations
@@ -15,12 +17,14 @@ from __future__ import annotations
 import dataclasses
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Annotated
 
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.config import TrainConfig
 from ppo_jax.tools.export import (
     DEFAULT_NAME,
     DEFAULT_PLATFORMS,
@@ -60,6 +64,9 @@ class ExportArgs:
     """Where to write the artefact (default RUN_DIR/policy.jax); its metadata goes to OUTPUT.json."""
     platforms: tuple[str, ...] = DEFAULT_PLATFORMS
     """Platforms to lower for (any of cpu, cuda, rocm, tpu); the loader's default device picks one."""
+    trust_task: bool = False
+    """Import the task file or module the run names by its path (``dir/file.py:Class``), which runs its
+    code; without it such a run is refused (a registered task needs no trust)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -67,6 +74,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = parse_command(ExportArgs, argv)
     try:
+        if args.trust_task and (Path(args.run_dir) / "config.json").is_file():
+            TrainConfig.load(Path(args.run_dir) / "config.json", trust_task=True)  # envs.trust of its task
         path = export(args.run_dir, args.output, args.platforms)
     except (ValueError, OSError, ImportError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import sys
@@ -46,6 +47,7 @@ from typing import Any
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import flag_value, make_callable
 from ppo_jax.config import TRACED_FIELDS, TrainConfig
+from ppo_jax.host.files import write_atomic
 from ppo_jax.host.sweep import SweepResult, plan, read_spec
 from ppo_jax.host.sweep import sweep as train_sweep
 from ppo_jax.tools import plot
@@ -75,23 +77,24 @@ def sweep(
 def write_summary(result: SweepResult) -> None:
     """``summary.md``, ``summary.csv`` and ``curves.png`` in the sweep directory."""
     assert result.sweep_dir is not None
-    (result.sweep_dir / "summary.md").write_text(result.table())
-    with (result.sweep_dir / "summary.csv").open("w", newline="") as f:
-        swept = list(result.summaries[0].values)
-        writer = csv.writer(f)
-        writer.writerow(["run", "seed", *swept, "env_steps", "final_return", "best_return", "diverged"])
-        for s in result.summaries:
-            writer.writerow(
-                [
-                    s.name,
-                    s.seed,
-                    *(s.values[n] for n in swept),
-                    s.env_steps,
-                    s.final_return,
-                    s.best_return,
-                    s.diverged or "",
-                ]
-            )
+    write_atomic(result.sweep_dir / "summary.md", result.table())
+    swept = list(result.summaries[0].values)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(["run", "seed", *swept, "env_steps", "final_return", "best_return", "diverged"])
+    for s in result.summaries:
+        writer.writerow(
+            [
+                s.name,
+                s.seed,
+                *(s.values[n] for n in swept),
+                s.env_steps,
+                s.final_return,
+                s.best_return,
+                s.diverged or "",
+            ]
+        )
+    write_atomic(result.sweep_dir / "summary.csv", text.getvalue())
 
     drawn = [s.run_dir for s in result.summaries if s.run_dir is not None and math.isfinite(s.final_return)]
     runs = [dataclasses.asdict(s) | {"run_dir": str(s.run_dir)} for s in result.summaries]
@@ -102,7 +105,7 @@ def write_summary(result: SweepResult) -> None:
         "runs": runs,
         "names_drawn": [d.name for d in drawn],
     }
-    (result.sweep_dir / "summary.json").write_text(json.dumps(record, indent=2, default=float))
+    write_atomic(result.sweep_dir / "summary.json", json.dumps(record, indent=2, default=float))
     if drawn:
         groups = plot.group_seeds(plot.load_curves(drawn))
         plot.plot_groups(groups, result.sweep_dir / "curves.png", title=f"{result.configs[0].env} sweep")
@@ -163,7 +166,7 @@ def parse(argv: Sequence[str]) -> tuple[TrainConfig, list[int], dict[str, list[A
             rest += [arg, *given]
         i = j
     if resume:
-        saved = TrainConfig.from_json(json.dumps(read_spec(Path(resume))["base"]))
+        saved = _resumed_base(Path(resume), rest)
         total = flag_value(rest, "--total-timesteps")
         cfg = saved.replace(total_timesteps=int(total) if total else saved.total_timesteps)
         return cfg, [], {}, name, resume
@@ -174,6 +177,29 @@ def parse(argv: Sequence[str]) -> tuple[TrainConfig, list[int], dict[str, list[A
     seeds = list(range(cfg.seed, cfg.seed + n_seeds))
     plan(cfg, seeds, values)  # refuses what cannot be swept before anything compiles
     return cfg, seeds, values, name, resume
+
+
+def _resumed_base(sweep_dir: Path, rest: Sequence[str]) -> TrainConfig:
+    """The base config of the sweep at ``sweep_dir`` (its ``sweep.json``), its task trusted only where
+    the command line says so: ``--env`` with the same path, or ``--trust-task`` (``envs.trust``)."""
+    import envs
+
+    spec, where = read_spec(sweep_dir), sweep_dir / "sweep.json"
+    if not isinstance(spec, dict) or not isinstance(spec.get("base"), dict):
+        raise ValueError(f"{where} is not a sweep's record (a JSON object whose 'base' holds the runs' config)")
+    try:
+        saved = TrainConfig.from_json(json.dumps(spec["base"]), trust_task="--trust-task" in rest)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {err}") from err
+    given = flag_value(rest, "--env")
+    if given is not None:
+        if given != saved.env:
+            raise ValueError(
+                f"--env {given} differs from the resumed sweep's env {saved.env!r}; drop --env to continue it"
+            )
+        envs.trust(saved.env)  # the user named the sweep's task
+    envs.require_trusted(saved.env)
+    return saved.replace()  # the checks that need the task's class, now that it is trusted
 
 
 def main(argv: Sequence[str] | None = None) -> int:

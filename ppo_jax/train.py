@@ -7,6 +7,10 @@ update: an accelerator's layout) or ``auto`` (the default: ``parallel`` where JA
 on an accelerator with MJX, ``cpu`` otherwise; the run says which and why). With
 ``--resume RUN_DIR`` they come from that run's saved ``config.json``; flags override
 them. Run with ``--help`` for every flag.
+
+A resumed run that names a task of one's own by its path (``--env my_tasks.py:MyTask``)
+imports it only when told to: pass ``--env`` with the same path, or ``--trust-task``
+(a run directory is data, and importing a task runs its code; docs/TASKS.md).
 """
 
 from __future__ import annotations
@@ -25,10 +29,12 @@ def parse(argv: Sequence[str], log: Callable[[str], None] = print):
     ``log`` gets the preset ``--preset auto`` chose and why."""
     import tyro
 
+    import envs
     from ppo_jax.config import TrainConfig, deferred_validation
     from ppo_jax.presets import LAYOUT_CHOICES, preset
 
     argv, layout = _preset_flag(argv)
+    argv, trust_task = _trust_flag(argv)
     resume = flag_value(argv, "--resume")
     if resume and layout is not None:
         raise ValueError(f"--preset {layout} with --resume: a resumed run keeps its saved settings; drop --preset")
@@ -52,15 +58,19 @@ def parse(argv: Sequence[str], log: Callable[[str], None] = print):
             raise FileNotFoundError(
                 f"--resume {resume}: no run there ({cfg_path} is missing); pass a run directory made by ppo_jax.train"
             )
-        base = TrainConfig.load(cfg_path)
+        base = TrainConfig.load(cfg_path, trust_task=trust_task)
         for flag, saved in (("--env", base.env), ("--algo", base.algo)):
             given = flag_value(argv, flag)
             if given and given != saved:
                 raise ValueError(
                     f"{flag} {given} differs from the resumed run's {flag[2:]} {saved!r}; drop {flag} to continue it"
                 )
+        if flag_value(argv, "--env"):  # the user named the run's task: they trust it
+            envs.trust(base.env)
+        envs.require_trusted(base.env)  # before anything is built or written
         return command_line(base).replace()  # validates
     env, algo = flag_value(argv, "--env") or TrainConfig.env, flag_value(argv, "--algo") or TrainConfig.algo
+    envs.trust(env)  # a fresh run's task is the one the command line names
     if layout == "auto":
         layout, why, primary = _auto_layout(command_line(preset(env, algo)))
         if primary:
@@ -80,6 +90,13 @@ def _preset_flag(argv: Sequence[str]) -> tuple[list[str], str | None]:
         else:
             rest.append(arg)
     return rest, layout
+
+
+def _trust_flag(argv: Sequence[str]) -> tuple[list[str], bool]:
+    """``argv`` without ``--trust-task`` (not a setting: it is not saved in config.json), and
+    whether it was there."""
+    rest = [a for a in argv if a != "--trust-task"]
+    return rest, len(rest) < len(argv)
 
 
 def _auto_layout(cfg) -> tuple[str, str, bool]:

@@ -55,6 +55,8 @@ def test_tiny_run_writes_the_run_directory_and_resumes(tmp_path, subprocess_env)
             ["--env", "pointmass", "--algo", "trpo", "--target-kl", "0"],
             "target_kl=0.0 is TRPO's KL bound and must be > 0",
         ),
+        (["--env", "pointmass", "--learning-rate", "inf"], "learning_rate=inf must be a finite number"),
+        (["--env", "pointmass", "--init-log-std", "nan"], "init_log_std=nan must be a finite number"),
     ],
 )
 def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, capsys):
@@ -63,6 +65,22 @@ def test_bad_input_exits_nonzero_with_a_message_and_no_traceback(args, pattern, 
     assert main(args) == 2  # in this process: an exception escaping main would fail the test
     err = capsys.readouterr().err
     assert re.search(pattern, err) and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize(
+    "kwargs,pattern",
+    [
+        (["dt", "abc"], r"env_kwargs \{'dt': 'abc'\}: task 'pointmass' takes a number for option dt \(default 0.1\)"),
+        (["speed", "2"], r"env_kwargs \{'speed': 2\}: task 'pointmass' has no option speed; its options are: dt"),
+    ],
+)
+def test_a_bad_env_kwargs_option_is_refused_before_the_run_directory(kwargs, pattern, tmp_path, capsys):
+    from ppo_jax.train import main
+
+    assert main([*TINY_ARGS, "--env-kwargs", *kwargs, "--output-dir", str(tmp_path / "runs"), "--run-name", "r"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(pattern, err) and "Traceback" not in err, err
+    assert not (tmp_path / "runs").exists()
 
 
 def test_bad_input_from_a_shell_exits_2_with_the_message_alone(subprocess_env):

@@ -1,6 +1,7 @@
 """Config validation: bad values are refused before anything compiles, with what would work."""
 
 import dataclasses
+import math
 
 import pytest
 
@@ -29,12 +30,38 @@ def test_indivisible_batch_names_fields_and_a_fix():
             "walker",
             "env='walker': unknown task 'walker'; did you mean 'walker2d'.*The tasks are ant, halfcheetah",
         ),
-        ("env_kwargs", {"bogus": 1}, "task 'pointmass' has no option bogus"),
+        ("env_kwargs", {"bogus": 1}, "env_kwargs {'bogus': 1}: task 'pointmass' has no option bogus"),
+        ("env_kwargs", {"dt": "abc"}, "env_kwargs .*: task 'pointmass' takes a number for option dt .*not 'abc'"),
+        ("env_kwargs", {"dt": True}, "takes a number for option dt"),
+        ("learning_rate", math.inf, "learning_rate=inf must be a finite number"),
+        ("init_log_std", math.nan, "init_log_std=nan must be a finite number"),
+        ("gamma", math.nan, "gamma=nan must be a finite number"),
+        ("reward_clip", -math.inf, "reward_clip=-inf must be a finite number"),
+        ("distributed_timeout", math.inf, "distributed_timeout=inf must be a finite number"),
     ],
 )
 def test_bad_values(field, value, pattern):
     with pytest.raises(ValueError, match=pattern):
         TrainConfig(**{"env": "pointmass", field: value})
+
+
+def test_every_float_setting_refuses_nan_and_inf_but_reward_clip_takes_inf():
+    """nan passes no comparison and inf passes ``> 0``: each float field is checked for itself."""
+    cfg = TrainConfig(env="pointmass")
+    floats = [f.name for f in dataclasses.fields(cfg) if isinstance(getattr(cfg, f.name), float)]
+    assert {"learning_rate", "gamma", "init_log_std", "reward_scale", "checkpoint_minutes"} <= set(floats)
+    for name in floats:
+        for bad in (math.nan, -math.inf) + (() if name == "reward_clip" else (math.inf,)):
+            with pytest.raises(ValueError, match=f"{name}={bad!r} must be a finite number"):
+                TrainConfig(**{"env": "pointmass", name: bad})
+    assert TrainConfig(env="pointmass", reward_clip=math.inf).reward_clip == math.inf  # no clipping
+
+
+@pytest.mark.parametrize("text", ["[]", "3", "null"])
+def test_a_config_file_that_is_not_an_object_is_named(tmp_path, text):
+    (tmp_path / "config.json").write_text(text)
+    with pytest.raises(ValueError, match=f"{tmp_path / 'config.json'}: a config is a JSON object of settings"):
+        TrainConfig.load(tmp_path / "config.json")
 
 
 def test_json_round_trip_and_derived_sizes():

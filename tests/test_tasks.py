@@ -129,17 +129,25 @@ def test_a_field_that_is_not_mujocos_is_refused():
 
 
 def test_a_task_path_that_does_not_resolve_says_what_to_give(tmp_path):
+    """The name of a path is only checked for its form; finding the class says what is wrong."""
+    missing = str(tmp_path / "nothing.py") + ":Task"
+    assert envs.canonical(missing) == missing
     with pytest.raises(ValueError, match="there is no file"):
-        envs.canonical(str(tmp_path / "nothing.py") + ":Task")
+        envs.get_class(missing)
     with pytest.raises(ValueError, match="cannot import 'no_such_module'.*PYTHONPATH"):
-        envs.canonical("no_such_module:Task")
+        envs.get_class("no_such_module:Task")
     with pytest.raises(ValueError, match="has no task class 'Cart'.*its task classes: Puck"):
-        envs.canonical(PUCK.replace(":Puck", ":Cart"))
+        envs.get_class(PUCK.replace(":Puck", ":Cart"))
+    with pytest.raises(ValueError, match="not a task name or a path to a task class"):
+        envs.canonical("tasks.py:not-a-class")
+    with pytest.raises(ValueError, match="env=.*there is no file"):
+        ppo_jax.TrainConfig(env=missing)  # a config named in code imports its task to check it
 
 
 def test_the_example_is_found_by_its_path_and_registered_by_name():
-    assert envs.canonical(PUCK) == PUCK and PUCK in envs.names()
+    assert envs.canonical(PUCK) == PUCK
     cls = envs.get_class(PUCK)
+    assert PUCK in envs.names()  # registered under its path once imported
     assert cls.__name__ == "Puck" and "examples" in sys.modules[cls.__module__].__file__
     envs.register("puck-by-name", cls)
     assert envs.make("puck-by-name", backend="native").observation_size == 6
@@ -187,7 +195,8 @@ def test_the_example_trains_on_both_backends_and_they_agree(tmp_path, subprocess
     np.testing.assert_allclose(
         float(first["mjx"]["rollout/reward"]), float(first["native"]["rollout/reward"]), atol=1e-4
     )
-    scores = {b: ppo_jax.evaluate(tmp_path / b, episodes=4, backend=b, seed=3) for b in envs.BACKENDS}
+    # The runs were made by another process: their config.json is data, and the task is imported on trust.
+    scores = {b: ppo_jax.evaluate(tmp_path / b, episodes=4, backend=b, seed=3, trust_task=True) for b in envs.BACKENDS}
     np.testing.assert_allclose(scores["mjx"].returns, scores["native"].returns, rtol=1e-4)
 
     keys = jax.random.split(jax.random.PRNGKey(7), 16)

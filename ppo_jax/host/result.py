@@ -68,12 +68,13 @@ def result(
     return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state), trainer.networks)
 
 
-def load(run_dir: str | Path) -> TrainResult:
-    """The latest checkpoint of a run directory, as a :class:`TrainResult`."""
+def load(run_dir: str | Path, *, trust_task: bool = False) -> TrainResult:
+    """The latest checkpoint of a run directory, as a :class:`TrainResult`. A task the run names
+    by its path is imported only with ``trust_task`` (or once trusted, ``envs.trust``)."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (config.json is missing)")
-    cfg = TrainConfig.load(run_dir / "config.json")
+    cfg = TrainConfig.load(run_dir / "config.json", trust_task=trust_task)
     trainer = make_train(cfg)
     checkpointer = Checkpointer(run_dir / "checkpoints")
     try:

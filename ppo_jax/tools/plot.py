@@ -101,10 +101,7 @@ def _load_config(run_dir: Path) -> TrainConfig:
     path = run_dir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (config.json is missing)")
-    try:
-        return TrainConfig.load(path)
-    except (ValueError, TypeError) as err:
-        raise ValueError(f"{path}: {err}") from err
+    return TrainConfig.load(path)  # errors name the file; a task named by its path is not imported
 
 
 def available_metrics(columns: Sequence[str]) -> list[str]:

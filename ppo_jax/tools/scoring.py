@@ -110,15 +110,21 @@ def play_gymnasium(
     return np.array(returns), np.array(lengths)
 
 
-def evaluate(run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymnasium", seed: int = 0) -> Score:
+def evaluate(
+    run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymnasium", seed: int = 0, *, trust_task: bool = False
+) -> Score:
     """Scores a run (a run directory or a :class:`~ppo_jax.host.result.TrainResult`).
 
-    Raises ``ValueError`` for an unknown backend, a non-positive episode count,
-    or the Gymnasium backend on a task without a Gymnasium counterpart.
+    A run directory that names a task of one's own by its path imports it only with
+    ``trust_task`` (or where this process trusted the path already, ``envs.trust``):
+    importing it runs its code. Raises ``ValueError`` for an unknown backend, a
+    non-positive episode count, the Gymnasium backend on a task without a Gymnasium
+    counterpart, and (``envs.UntrustedTask``) a task path not trusted.
     """
     import jax
 
     import envs
+    from ppo_jax.config import TrainConfig
     from ppo_jax.core.evaluator import make_evaluator
     from ppo_jax.host.result import load
 
@@ -128,7 +134,14 @@ def evaluate(run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymna
         )
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1, e.g. 10")
-    result = load(run) if isinstance(run, (str, Path)) else run
+    if isinstance(run, (str, Path)):
+        if not (Path(run) / "config.json").is_file():
+            raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
+        saved = TrainConfig.load(Path(run) / "config.json", trust_task=trust_task)
+        if backend == "gymnasium":
+            envs.gymnasium_id(saved.env)  # a task without a Gymnasium twin is refused before it is loaded
+        run = load(run, trust_task=trust_task)
+    result = run
     cfg = result.config
     if backend == "gymnasium":
         env = make_gymnasium_env(cfg)

@@ -111,7 +111,12 @@ def check_task(task: str) -> None:
     import envs
 
     if task not in envs.GYMNASIUM_IDS:
-        what = "has no Gymnasium counterpart to play in" if envs.is_mujoco(task) else "is pure JAX: no MuJoCo model"
+        if envs.is_path(task):  # a task of one's own never has a Gymnasium twin: said without importing it
+            what = "is a task of one's own (named by its path), with no Gymnasium counterpart to play in"
+        elif envs.is_mujoco(task):
+            what = "has no Gymnasium counterpart to play in"
+        else:
+            what = "is pure JAX: no MuJoCo model"
         raise ValueError(
             f"task {task!r} {what}, so it cannot be rendered; videos work for {', '.join(sorted(envs.GYMNASIUM_IDS))}"
         )
