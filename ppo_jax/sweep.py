@@ -29,7 +29,8 @@ docs/BENCHMARKS.md, ``scripts/sweep_cost.py``.
 A run whose losses or parameters become non-finite is marked diverged
 (``DIVERGED`` in its directory, and in the summary); its last good checkpoint
 is kept and the others go on. ``--resume SWEEP_DIR`` continues a sweep from
-its runs' common latest checkpoint.
+its runs' common latest checkpoint; where a run has none it is refused, unless
+``--restart`` (every run starts again, its old files kept in ``previous-<time>/``).
 """
 
 from __future__ import annotations
@@ -62,12 +63,15 @@ def sweep(
     *,
     name: str | None = None,
     resume: str | Path | None = None,
+    restart: bool = False,
     progress_fn: Callable[[int, int], None] | None = None,
     log: Callable[[str], None] = print,
 ) -> SweepResult:
     """:func:`ppo_jax.host.sweep.sweep` (the K runs as one program), then the sweep
     directory's ``summary.md``, ``summary.csv``, ``summary.json`` and ``curves.png``."""
-    result = train_sweep(cfg, seeds, values, name=name, resume=resume, progress_fn=progress_fn, log=log)
+    result = train_sweep(
+        cfg, seeds, values, name=name, resume=resume, restart=restart, progress_fn=progress_fn, log=log
+    )
     if result.sweep_dir is not None:
         write_summary(result)
         log(f"sweep directory: {result.sweep_dir} (summary.md, curves.png)")
@@ -218,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     enable_compilation_cache()
     try:
-        result = sweep(cfg, seeds, values, name=name, resume=resume)
+        result = sweep(cfg, seeds, values, name=name, resume=resume, restart=bool(resume) and "--restart" in argv)
     except (ValueError, FileNotFoundError, FileExistsError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

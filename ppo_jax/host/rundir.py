@@ -13,12 +13,15 @@ import jax
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.host import distributed
 
+#: The file :func:`writable` writes and removes (one a kill left behind holds no run).
+PROBE = ".ppo_jax_write_test_"
+
 
 def writable(directory: Path, what: str) -> Path:
     """``directory``, created if missing; raises ``ValueError`` if it cannot be written."""
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / f".ppo_jax_write_test_{jax.process_index()}"
+        probe = directory / f"{PROBE}{jax.process_index()}"
         probe.write_text("")
         probe.unlink()
     except OSError as err:
@@ -53,7 +56,7 @@ def new_run_dir(cfg: TrainConfig) -> Path:
     default = f"{task_label(cfg.env)}_s{cfg.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     name = cfg.run_name or distributed.broadcast_str(default)
     run_dir = Path(cfg.output_dir) / name
-    held = run_dir.is_dir() and any(run_dir.iterdir())
+    held = run_dir.is_dir() and any(not p.name.startswith(PROBE) for p in run_dir.iterdir())
     distributed.barrier("ppo_jax: run directory checked")  # by every process before any writes to it
     if held:
         raise FileExistsError(
@@ -144,7 +147,7 @@ def start_over(run_dir: Path) -> Path | None:
     ``run_dir/previous-<time>/``, earlier such folders excepted; returns that folder, or
     ``None`` if there was nothing to move. Each move is a rename, so nothing is copied
     and a crash in between leaves every file whole in one of the two places."""
-    items = [p for p in run_dir.iterdir() if not p.name.startswith(PREVIOUS) and not p.name.startswith(".ppo_jax")]
+    items = [p for p in run_dir.iterdir() if not p.name.startswith((PREVIOUS, PROBE))]
     if not items:
         return None
     aside = run_dir / f"{PREVIOUS}{time.strftime('%Y%m%d-%H%M%S')}"
