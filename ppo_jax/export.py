@@ -1,4 +1,4 @@
-"""Exporting a run's policy: ``python -m ppo_jax.export RUN_DIR [--output PATH] [--platforms cpu cuda]``.
+"""Exporting a run's policy: ``python -m ppo_jax.export RUN_DIR [--output PATH] [--platforms cpu cuda] [--overwrite]``.
 
 Writes the run's deterministic policy, every parameter baked in, as a
 serialized :mod:`jax.export` artefact (default ``RUN_DIR/policy.jax``) that
@@ -6,7 +6,7 @@ maps ``float32[N, obs_size]`` to ``float32[N, action_size]`` and loads with jax
 alone, and its description as JSON next to it (``PATH.json``). The export
 itself is :mod:`ppo_jax.tools.export` (the artefact and how to load it); this
 module is its command line, and the API function
-``ppo_jax.export(run, path=None, platforms=("cpu", "cuda")) -> Path``
+``ppo_jax.export(run, path=None, platforms=("cpu", "cuda"), *, overwrite=False) -> Path``
 (``ppo_jax.export.load_policy(path) -> policy(obs)``). A run that names a task of
 one's own by its path is exported only with ``--trust-task`` (importing the task runs
 its code; docs/TASKS.md).
@@ -62,6 +62,8 @@ class ExportArgs:
     """Run directory made by ppo_jax.train."""
     output: str | None = None
     """Where to write the artefact (default RUN_DIR/policy.jax); its metadata goes to OUTPUT.json."""
+    overwrite: bool = False
+    """Replace an existing artefact (and its OUTPUT.json); without it an existing one is refused."""
     platforms: tuple[str, ...] = DEFAULT_PLATFORMS
     """Platforms to lower for (any of cpu, cuda, rocm, tpu); the loader's default device picks one."""
     trust_task: bool = False
@@ -76,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.trust_task and (Path(args.run_dir) / "config.json").is_file():
             TrainConfig.load(Path(args.run_dir) / "config.json", trust_task=True)  # envs.trust of its task
-        path = export(args.run_dir, args.output, args.platforms)
+        path = export(args.run_dir, args.output, args.platforms, overwrite=args.overwrite)
     except (ValueError, OSError, ImportError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from conftest import TINY_CONFIG  # test_evaluate's halfcheetah shapes: the chun
 import ppo_jax
 from ppo_jax import CheckpointError, TrainConfig
 from ppo_jax.core.trainer import make_train
+from ppo_jax.host.logs import MetricsError
 from ppo_jax.host.result import deterministic_policy
 
 # test_trainer's SMALL shapes (the compiled chunk is shared through the compilation cache), 4 chunks.
@@ -176,8 +177,11 @@ def test_bad_inputs(pointmass_run, tmp_path):
     no_checkpoint = tmp_path / "fresh"
     no_checkpoint.mkdir()
     shutil.copy(pointmass_run.run_dir / "config.json", no_checkpoint)
-    with pytest.raises(CheckpointError, match="no checkpoint"):
+    with pytest.raises(CheckpointError, match=r"no checkpoint in .*fresh .*was the run saved"):
         ppo_jax.export(no_checkpoint)
+    with pytest.raises(CheckpointError, match=r"no checkpoint in .*fresh .*was the run saved"):
+        ppo_jax.evaluate(no_checkpoint, backend="mjx")
+    assert [p.name for p in no_checkpoint.iterdir()] == ["config.json"]  # reading it created no checkpoints/
     with pytest.raises(OSError, match="is a directory"):
         ppo_jax.export(pointmass_run, tmp_path)
     (tmp_path / "file").write_text("")
@@ -187,6 +191,71 @@ def test_bad_inputs(pointmass_run, tmp_path):
         ppo_jax.export(dataclasses.replace(pointmass_run, run_dir=None))
     with pytest.raises(ValueError, match="choose one or more of cpu, cuda, rocm, tpu"):
         ppo_jax.export(pointmass_run, tmp_path / "gpu.jax", platforms=("cpu", "gpu"))
+
+
+def listing(root: Path) -> dict[str, tuple[int, int] | str]:
+    """Every file under ``root`` with its size and modification time; directories by name."""
+    return {
+        str(p.relative_to(root)): "dir" if p.is_dir() else (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in root.rglob("*")
+    }
+
+
+def test_reading_a_run_creates_nothing_in_it_and_needs_no_metrics(pointmass_run, tmp_path):
+    run = tmp_path / "pm"
+    shutil.copytree(pointmass_run.run_dir, run, ignore=shutil.ignore_patterns("policy.jax*"))
+    (run / "metrics.csv").write_bytes(b"\xff\x00 not a metrics file\n")
+    with pytest.raises(MetricsError):  # a load that reads the metrics refuses these
+        ppo_jax.load(run)
+    before = listing(run)
+    path = ppo_jax.export(run)
+    score = ppo_jax.evaluate(run, episodes=2, backend="mjx")
+    after = listing(run)
+    assert set(after) - set(before) == {"policy.jax", "policy.jax.json"}
+    assert {k: after[k] for k in before} == before  # nothing else created, changed or removed
+    obs = observations(pointmass_run, 7)
+    np.testing.assert_allclose(ppo_jax.export.load_policy(path)(obs), pointmass_run.policy(obs), **TIGHT)
+    reference = ppo_jax.evaluate(pointmass_run, episodes=2, backend="mjx")  # the run's own state, in memory
+    np.testing.assert_array_equal(score.returns, reference.returns)
+
+
+def test_an_existing_policy_is_replaced_only_when_asked(pointmass_run, exported, tmp_path, monkeypatch):
+    kept = exported.read_bytes()
+    with pytest.raises(FileExistsError) as info:
+        ppo_jax.export(pointmass_run)  # the default path, which the `exported` fixture wrote
+    assert str(info.value) == f"{exported} exists; pass --overwrite to replace it, or --output another path"
+    assert exported.read_bytes() == kept
+    target = tmp_path / "p.jax"
+    ppo_jax.export.metadata_path(target).write_text("{}")  # the description alone is not overwritten either
+    with pytest.raises(FileExistsError, match=r"p\.jax\.json exists; pass --overwrite"):
+        ppo_jax.export(pointmass_run, target)
+    assert not target.exists() and ppo_jax.export.metadata_path(target).read_text() == "{}"
+    target.write_bytes(b"an older artefact")
+    with monkeypatch.context() as m:  # the disk fills up while the new artefact is flushed
+        m.setattr("ppo_jax.host.files.os.fsync", lambda fd: (_ for _ in ()).throw(OSError(28, "No space left")))
+        with pytest.raises(OSError, match=rf"cannot write {target}: No space left"):
+            ppo_jax.export(pointmass_run, target, overwrite=True)
+    assert target.read_bytes() == b"an older artefact"  # written beside it and renamed: the old one is whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.jax", "p.jax.json"]  # no temporary file left
+    assert ppo_jax.export(pointmass_run, target, overwrite=True) == target
+    assert json.loads(ppo_jax.export.metadata_path(target).read_text())["file"] == "p.jax"
+    obs = observations(pointmass_run, 7)
+    np.testing.assert_allclose(ppo_jax.export.load_policy(target)(obs), pointmass_run.policy(obs), **TIGHT)
+
+
+def test_cli_refuses_to_overwrite_without_the_flag(pointmass_run, tmp_path, subprocess_env):
+    target = tmp_path / "p.jax"
+    target.write_bytes(b"an older artefact")
+    cmd = [sys.executable, "-m", "ppo_jax.export", str(pointmass_run.run_dir), "--output", str(target)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=subprocess_env, timeout=300)
+    assert out.returncode == 2 and out.stderr == (
+        f"error: {target} exists; pass --overwrite to replace it, or --output another path\n"
+    )
+    assert target.read_bytes() == b"an older artefact"
+    out = subprocess.run([*cmd, "--overwrite"], capture_output=True, text=True, env=subprocess_env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    obs = observations(pointmass_run, 7)
+    np.testing.assert_allclose(ppo_jax.export.load_policy(target)(obs), pointmass_run.policy(obs), **TIGHT)
 
 
 @pytest.mark.parametrize("case", ["missing run", "unwritable output"])

@@ -14,7 +14,7 @@ import numpy as np
 from ppo_jax.config import TrainConfig
 from ppo_jax.core.evaluator import make_policy
 from ppo_jax.core.networks import Networks
-from ppo_jax.core.trainer import Trainer, TrainState, make_train
+from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys
 from ppo_jax.host.checkpoint import Checkpointer
 from ppo_jax.host.logs import evals_from_metrics, read_metrics
 
@@ -68,18 +68,27 @@ def result(
     return TrainResult(cfg, state, metrics, evals, run_dir, deterministic_policy(trainer, state), trainer.networks)
 
 
-def load(run_dir: str | Path, *, trust_task: bool = False) -> TrainResult:
-    """The latest checkpoint of a run directory, as a :class:`TrainResult`. A task the run names
-    by its path is imported only with ``trust_task`` (or once trusted, ``envs.trust``)."""
+def load(run_dir: str | Path, *, trust_task: bool = False, metrics: bool = True) -> TrainResult:
+    """The latest readable checkpoint of a run directory, as a :class:`TrainResult`. A task the
+    run names by its path is imported only with ``trust_task`` (or once trusted, ``envs.trust``).
+
+    Reading creates and changes nothing in ``run_dir``. ``metrics=False`` leaves ``metrics.csv``
+    unread (``metrics`` and ``evals`` empty): scoring and exporting need the checkpoint alone.
+    A newer checkpoint that cannot be read is skipped for the older one with a
+    :class:`~ppo_jax.host.checkpoint.CheckpointWarning`; leaves an older checkpoint lacks (fields
+    added to the train state since) are the run's fresh initial state's, with a warning too.
+    Raises ``FileNotFoundError`` without ``config.json`` and
+    :class:`~ppo_jax.host.checkpoint.CheckpointError` without a readable, fitting checkpoint.
+    """
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (config.json is missing)")
     cfg = TrainConfig.load(run_dir / "config.json", trust_task=trust_task)
     trainer = make_train(cfg)
-    checkpointer = Checkpointer(run_dir / "checkpoints")
+    checkpointer = Checkpointer(run_dir / "checkpoints", read_only=True)
     try:
-        state = checkpointer.restore(trainer.state_shape)
+        state = checkpointer.restore(trainer.state_shape, fill=lambda: jax.jit(trainer.init)(run_keys(cfg.seed)[0]))
     finally:
         checkpointer.close()
-    metrics = read_metrics(run_dir) if (run_dir / "metrics.csv").exists() else {}
-    return result(cfg, trainer, state, metrics, run_dir)
+    rows = read_metrics(run_dir) if metrics and (run_dir / "metrics.csv").exists() else {}
+    return result(cfg, trainer, state, rows, run_dir)

@@ -1,4 +1,4 @@
-"""Exporting a run's policy (``python -m ppo_jax.export RUN_DIR [--output PATH] [--platforms cpu cuda]``).
+"""Exporting a run's policy (``python -m ppo_jax.export RUN_DIR [--output PATH] [--platforms cpu cuda] [--overwrite]``).
 
 Writes the run's deterministic policy -- the observation normaliser, the
 policy network's mean and the mapping into the action box, with every
@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 import ppo_jax
+from ppo_jax.host.files import write_atomic
 
 #: The artefact's file name in the run directory when no path is given.
 DEFAULT_NAME = "policy.jax"
@@ -47,12 +48,17 @@ def metadata_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def _prepare_output(path: Path) -> None:
-    """Refuses an output path that cannot be written (before any work is done)."""
+def _prepare_output(path: Path, overwrite: bool = False) -> None:
+    """Refuses an output path that cannot be written, or (without ``overwrite``) whose artefact
+    or description exists already (before any work is done)."""
     if path.is_dir():
         raise OSError(
             f"cannot write the policy to {path}: it is a directory; pass a file path, e.g. {path / DEFAULT_NAME}"
         )
+    if not overwrite:
+        for existing in (path, metadata_path(path)):
+            if existing.exists() or existing.is_symlink():
+                raise FileExistsError(f"{existing} exists; pass --overwrite to replace it, or --output another path")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -60,11 +66,9 @@ def _prepare_output(path: Path) -> None:
 
 
 def _write(path: Path, data: bytes | str) -> None:
+    """Writes ``data`` atomically: a reader sees the previous file or the new one, whole."""
     try:
-        if isinstance(data, bytes):
-            path.write_bytes(data)
-        else:
-            path.write_text(data)
+        write_atomic(path, data)
     except OSError as err:
         raise OSError(f"cannot write {path}: {err.strerror or err}") from err
 
@@ -144,13 +148,22 @@ def _serialize(exported: Any) -> bytes:
         raise ImportError(f"exporting needs the flatbuffers package (pip install flatbuffers): {err}") from err
 
 
-def export(run: str | Path | Any, path: str | Path | None = None, platforms: Sequence[str] = DEFAULT_PLATFORMS) -> Path:
+def export(
+    run: str | Path | Any,
+    path: str | Path | None = None,
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+    *,
+    overwrite: bool = False,
+) -> Path:
     """Writes a run's (a run directory's or a :class:`~ppo_jax.host.result.TrainResult`'s)
     deterministic policy to ``path`` (default ``RUN_DIR/policy.jax``) and its
-    metadata to ``PATH.json``; returns ``path``.
+    metadata to ``PATH.json``, each atomically; returns ``path``. An existing ``path`` or
+    ``PATH.json`` is replaced only with ``overwrite``. Reading a run directory creates nothing
+    in it but the two files (its ``metrics.csv`` is not read).
 
     Raises ``FileNotFoundError`` for a missing run directory,
-    :class:`~ppo_jax.host.checkpoint.CheckpointError` for a missing checkpoint,
+    :class:`~ppo_jax.host.checkpoint.CheckpointError` for a missing or unreadable checkpoint,
+    ``FileExistsError`` for an existing output without ``overwrite``,
     ``OSError`` for an output path that cannot be written, and ``ValueError``
     for an unknown platform or a result without a run directory and no ``path``.
     """
@@ -165,8 +178,8 @@ def export(run: str | Path | Any, path: str | Path | None = None, platforms: Seq
     if isinstance(run, (str, Path)) and not (Path(run) / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
     check_platforms(platforms)
-    _prepare_output(path)
-    result = load(run) if isinstance(run, (str, Path)) else run
+    _prepare_output(path, overwrite)
+    result = load(run, metrics=False) if isinstance(run, (str, Path)) else run
     exported, meta = export_policy(result, platforms)
     _write(path, _serialize(exported))
     meta["file"] = path.name

@@ -140,7 +140,7 @@ def evaluate(
         saved = TrainConfig.load(Path(run) / "config.json", trust_task=trust_task)
         if backend == "gymnasium":
             envs.gymnasium_id(saved.env)  # a task without a Gymnasium twin is refused before it is loaded
-        run = load(run, trust_task=trust_task)
+        run = load(run, trust_task=trust_task, metrics=False)
     result = run
     cfg = result.config
     if backend == "gymnasium":
