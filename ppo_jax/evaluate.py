@@ -78,7 +78,7 @@ def _render_video(args: EvalArgs) -> Any:
 
     gl.gl_backend()  # a MUJOCO_GL that cannot render fails here, before importing mujoco
     video.check_task(TrainConfig.load(Path(args.run_dir) / "config.json").env)  # before the slower load
-    run = load(args.run_dir, trust_task=args.trust_task)
+    run = load(args.run_dir, trust_task=args.trust_task, metrics=False)
     report = video.render(
         run,
         args.video,

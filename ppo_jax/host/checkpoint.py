@@ -223,6 +223,10 @@ class Checkpointer:
         if self.read_only:
             raise CheckpointError(f"{self.directory} was opened read-only; open it with read_only=False to save")
         record = {**(metadata or {}), FORMAT_KEY: FORMAT}
+        if step in self._manager.all_steps():
+            # A step saved again replaces the old one: a sweep's run that was ahead of the others
+            # when the sweep resumed at their common step, or a damaged step a restore skipped.
+            self._manager.delete(step)
         self._manager.save(step, args=ocp.args.StandardSave(_payload(state)), force=True, custom_metadata=record)
         self._manager.wait_until_finished()
 

@@ -178,13 +178,17 @@ def _start(
             raise FileNotFoundError(no_checkpoint_message(missing[0] if missing else runs[0].run_dir))
         start = min(alive)
     init = jax.jit(trainer.init)
+    fresh = [lambda r=r: init(run_keys(r.config.seed)[0]) for r in runs]  # also fills leaves a checkpoint lacks
+    if start and k == 1:  # one run: its newest readable checkpoint (a damaged newer one is skipped, with a warning)
+        start, state = checkpointers[0].restore_latest(trainer.state_shape, fill=fresh[0])
+        return program.assemble([state], [runs[0].config]), start, diverged
     states = []
-    for i, r in enumerate(runs):
+    for i in range(k):
         step = (start if not diverged[i] else checkpointers[i].latest_step()) if start else None
         if step is not None:
-            states.append(checkpointers[i].restore(trainer.state_shape, step))
+            states.append(checkpointers[i].restore(trainer.state_shape, step, fill=fresh[i]))
         else:
-            states.append(init(run_keys(r.config.seed)[0]))
+            states.append(fresh[i]())
     return program.assemble(states, [r.config for r in runs]), start, diverged
 
 
@@ -290,13 +294,13 @@ def _prepare(
     """``(checkpointers, state, start, diverged, compiled)``: the starting state (logged
     when resumed), each run's ``config.json``, the compiled program."""
     cfg, k = runs[0].config, program.k
-    checkpointers = [Checkpointer(r.run_dir / "checkpoints") if r.run_dir is not None else None for r in runs]
+    checkpointers = [Checkpointer(r.run_dir / "checkpoints", log=log) if r.run_dir is not None else None for r in runs]
     state, start, diverged = _start(program, runs, checkpointers, resuming, log)
     if start:
         per_run = " per run" if k > 1 else ""
         new = f"; new values: {', '.join(changes)}" if changes else ""
         log(f"resumed {home} at iteration {start} ({start * cfg.batch_size:,} env steps{per_run}){new}")
-        note = device_change(checkpointers[0].metadata(), program.devices_per_run)
+        note = device_change(checkpointers[0].metadata(start), program.devices_per_run)
         if note:
             log(f"note: {note}")
     for r in runs:  # without the launch settings, which are each process's own

@@ -133,7 +133,7 @@ def _load(run: str | Path | TrainResult) -> TrainResult:
     if not (Path(run) / "config.json").exists():
         raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
     check_task(TrainConfig.load(Path(run) / "config.json").env)
-    return load(run)
+    return load(run, metrics=False)
 
 
 @dataclasses.dataclass(frozen=True)
