@@ -81,16 +81,76 @@ def test_json_round_trip_and_derived_sizes():
         cfg.seed = 3  # type: ignore[misc]
 
 
-def test_every_preset_is_valid():
-    for algo, tasks in PRESETS.items():
-        for name in tasks:
-            cfg = preset(name, algo=algo)
-            assert cfg.env == name and cfg.algo == algo and cfg.batch_size % (cfg.num_minibatches or 1) == 0
-    for algo, tasks in PARALLEL_PRESETS.items():
-        for name in tasks:
-            cfg = preset(name, algo=algo, layout="parallel")
-            assert cfg.env == name and cfg.num_envs >= 2048, "the parallel layout is thousands of envs"
-            assert cfg.num_envs > preset(name, algo=algo).num_envs
+#: The layouts the docs state for the presets, an independent statement of them: ``(algo,
+#: task, layout) -> (num_envs, unroll_length, update_epochs, minibatch size)``. README.md's
+#: parallel table ("2048 x 4, the CPU preset's update (10 epochs of 1024-sample minibatches)",
+#: "2048 x 8, 10 epochs of 64-sample minibatches", "2048 x 10, 10 epochs of 8 minibatches",
+#: the humanoids "as Hopper's"); its prose on the CPU presets ("Hopper's preset makes 320
+#: Adam steps of 64 samples per 2048 env steps", HalfCheetah's "64 envs x 64 steps, 10 epochs
+#: of 1024-sample minibatches"); docs/USAGE.md's SB3 settings ("TRPO: ... 2048 steps,
+#: minibatch 128", "a rollout of n steps run as 8 envs x n/8 steps"; A2C "5 steps per rollout").
+DOCUMENTED_LAYOUTS = {
+    ("ppo", "halfcheetah", "parallel"): (2048, 4, 10, 1024),
+    ("ppo", "hopper", "parallel"): (2048, 8, 10, 64),
+    ("ppo", "reacher", "parallel"): (2048, 10, 10, 2048 * 10 // 8),
+    ("ppo", "humanoid", "parallel"): (2048, 8, 10, 64),
+    ("ppo", "humanoidstandup", "parallel"): (2048, 8, 10, 64),
+    ("ppo", "hopper", "cpu"): (8, 256, 10, 64),
+    ("ppo", "halfcheetah", "cpu"): (64, 64, 10, 1024),
+    ("trpo", "hopper", "cpu"): (8, 256, 10, 128),
+    ("trpo", "halfcheetah", "cpu"): (8, 256, 10, 128),
+}
+
+
+@pytest.mark.parametrize("algo,task,layout", sorted(DOCUMENTED_LAYOUTS))
+def test_a_preset_has_the_layout_the_docs_state(algo, task, layout):
+    num_envs, unroll, epochs, minibatch = DOCUMENTED_LAYOUTS[algo, task, layout]
+    cfg = preset(task, algo=algo, layout=layout)
+    assert (cfg.num_envs, cfg.unroll_length, cfg.update_epochs) == (num_envs, unroll, epochs)
+    # the minibatch size from the batch the docs give, not from TrainConfig's own arithmetic
+    assert num_envs * unroll // cfg.num_minibatches == minibatch
+
+
+def test_the_a2c_presets_make_sb3s_five_step_rollouts():
+    # docs/USAGE.md: SB3's A2C, "5 steps per rollout" (on 8 envs), one update per rollout
+    for task in ("hopper", "halfcheetah", "walker2d"):
+        cfg = preset(task, algo="a2c")
+        assert (cfg.num_envs, cfg.unroll_length, cfg.num_minibatches) == (8, 5, None)
+
+
+def test_the_parallel_presets_are_2048_envs_and_keep_the_cpu_presets_update():
+    """README.md: "PPO on 2048 envs per update" for every parallel preset, and for HalfCheetah
+    and Hopper "the CPU preset's update": the same minibatch size, epochs and learning rate
+    (so the Adam steps per env step stay the CPU preset's), on a different number of envs.
+    The constructor checks none of this."""
+    assert set(PARALLEL_PRESETS) == {"ppo"}  # README: the parallel layout is PPO's
+    for task in PARALLEL_PRESETS["ppo"]:
+        wide, cpu = preset(task, layout="parallel"), preset(task)
+        assert wide.num_envs == 2048, task
+        assert wide.env == cpu.env == task and wide.algo == "ppo"
+        why = choose_layout(task, "ppo", "gpu")[1]
+        assert "2048 MJX envs per update" in why, why  # the log of --preset auto says the width
+    for task in ("halfcheetah", "hopper"):
+        wide, cpu = preset(task, layout="parallel"), preset(task)
+        assert wide.num_envs != cpu.num_envs
+        per_step = lambda c: c.num_envs * c.unroll_length // c.num_minibatches  # noqa: E731
+        assert per_step(wide) == per_step(cpu), task
+        assert (wide.update_epochs, wide.learning_rate, wide.anneal_lr) == (
+            cpu.update_epochs,
+            cpu.learning_rate,
+            cpu.anneal_lr,
+        ), task
+
+
+def test_every_cpu_preset_is_the_few_env_layout():
+    """ppo_jax/presets.py and README.md: the ``cpu`` layout is "few envs" (8-256), and every
+    algorithm has a preset for the same tasks (a task trained by ppo can be by a2c and trpo)."""
+    tasks = set(PRESETS["ppo"])
+    for algo, presets in PRESETS.items():
+        assert set(presets) == tasks, algo
+        for task in presets:
+            cfg = preset(task, algo=algo)
+            assert 8 <= cfg.num_envs <= 256, (algo, task, cfg.num_envs)
 
 
 def test_the_layout_follows_the_device_and_the_backend():
@@ -120,6 +180,7 @@ def test_preset_flag_picks_the_layout_and_logs_the_automatic_choice(monkeypatch)
 
     from ppo_jax.train import parse
 
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")  # what --preset auto asks, on any host
     logs: list[str] = []
     cfg = parse(["--env", "hopper"], logs.append)
     assert cfg.num_envs == preset("hopper").num_envs and len(logs) == 1 and logs[0].startswith("preset: cpu (")
@@ -189,33 +250,43 @@ def test_every_field_is_traced_static_or_host_side():
         assert set(algos.get(a).SETTINGS) <= set(names)
 
 
-def test_backend_auto_follows_the_machine(monkeypatch):
+@pytest.mark.parametrize("platform", ["cpu", "gpu", "tpu"])
+def test_backend_auto_follows_the_machine(monkeypatch, platform):
     """``--backend auto`` (the default): native where JAX sees only a CPU, MJX on an accelerator;
-    a run logs the choice and keeps the resolved backend in its config."""
+    a run logs the choice and keeps the resolved backend in its config. JAX's platform is
+    set here, so each answer is tested on any host (a CPU-only one or a GPU one)."""
     import jax
 
     import envs
     from ppo_jax.core.trainer import resolve_backend
 
+    monkeypatch.setattr(jax, "default_backend", lambda: platform)
+    expected = "native" if platform == "cpu" else "mjx"
     assert TrainConfig().backend == "auto"
-    assert jax.default_backend() == "cpu"  # this machine
-    assert envs.resolve_backend("auto")[0] == "native"
+    backend, why = envs.resolve_backend("auto")
+    assert backend == expected
+    assert ("no accelerator" in why) if platform == "cpu" else (f"JAX runs on {platform}" in why), why
+    # a backend given is kept whatever the platform
     assert envs.resolve_backend("mjx")[0] == "mjx" and envs.resolve_backend("native")[0] == "native"
     logs: list[str] = []
     cfg = resolve_backend(preset("hopper"), logs.append)
-    assert cfg.backend == "native" and TrainConfig.from_json(cfg.to_json()).backend == "native"
-    assert len(logs) == 1 and "native" in logs[0] and "auto" in logs[0] and "no accelerator" in logs[0]
+    assert cfg.backend == expected and TrainConfig.from_json(cfg.to_json()).backend == expected
+    assert len(logs) == 1 and logs[0].startswith(f"physics: {expected} (") and why in logs[0]
     assert resolve_backend(preset("hopper", backend="mjx"), logs.append).backend == "mjx" and len(logs) == 1
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    backend, why = envs.resolve_backend("auto")
-    assert backend == "mjx" and "gpu" in why
     with pytest.raises(ValueError, match="threads is an option of the native backend"):
         TrainConfig(env="hopper", backend="mjx", env_kwargs={"threads": 2})
 
 
-def test_backend_auto_on_a_cpu_refuses_several_devices_and_leaves_pure_jax_tasks_alone():
+def test_backend_auto_on_a_cpu_refuses_several_devices_and_leaves_pure_jax_tasks_alone(monkeypatch):
+    import jax
+
     from ppo_jax.core.trainer import resolve_backend
 
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     with pytest.raises(ValueError, match="--backend auto chose native.*--backend mjx"):
         resolve_backend(preset("hopper", num_devices=2))
+    assert resolve_backend(preset("pointmass", num_devices=2)).backend == "auto"
+    # on an accelerator auto is MJX, which splits the envs over the devices: nothing to refuse
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert resolve_backend(preset("hopper", num_devices=2)).backend == "mjx"
     assert resolve_backend(preset("pointmass", num_devices=2)).backend == "auto"

@@ -1,6 +1,8 @@
 """The package's layers, read from the source: no import cycle, no module importing
-another's private names, each layer importing only the layers below it, and no
-module longer than a screenful of screens."""
+another's private names, each layer importing only the layers below it, no layer taking
+names through the package's public API (``ppo_jax/__init__.py``, which imports every
+layer), and no module longer than a screenful of screens. Each rule is a function of an
+import graph (or of sources) and is also run on a synthetic one that breaks it."""
 
 from __future__ import annotations
 
@@ -9,17 +11,38 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("ppo_jax", "envs")
+API = "ppo_jax"
 
-#: Which layers a layer may import (by module-name prefix); checked for every import,
-#: those inside functions too.
-ALLOWED: dict[str, tuple[str, ...]] = {
-    "envs": ("envs",),
-    "ppo_jax.core": ("envs", "ppo_jax.core", "ppo_jax.algos", "ppo_jax.config"),
-    "ppo_jax.algos": ("ppo_jax.algos", "ppo_jax.core"),
-    "ppo_jax.config": ("envs", "ppo_jax.algos"),
-    "ppo_jax.presets": ("ppo_jax.config",),
-    "ppo_jax.host": ("envs", "ppo_jax.host", "ppo_jax.core", "ppo_jax.algos", "ppo_jax.config"),
-}
+#: The layers, lowest first, each by its module-name prefixes (a module is in the layer of
+#: its longest matching prefix): a module may import its own layer and those before it,
+#: never one after it. Read from the imports (those inside functions too):
+#:
+#: - ``core`` and ``algos`` do import each other as packages: the update rules (``algos/``)
+#:   use ``core/``'s networks, observation statistics and losses, and ``core/trainer.py``
+#:   runs the update rules. Module by module the direction is strict: core's parts
+#:   (networks, normalize, losses, gae, rollout, evaluator) < algos < ``core.trainer``.
+#: - ``config`` imports ``algos`` (each algorithm's defaults and settings, in a function),
+#:   so config sits above algos; ``core.trainer`` imports config.
+#: - ``presets`` imports only config; ``tools/plot.py`` and the commands import presets.
+#: - ``tools`` loads runs through ``host`` and evaluates through ``core.evaluator``.
+#: - the commands and the public API (``ppo_jax/__init__.py``, ``ppo_jax/NAME.py``) are on top.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("envs", ("envs",)),
+    ("core's parts", ("ppo_jax.core",)),
+    ("algos", ("ppo_jax.algos",)),
+    ("config", ("ppo_jax.config",)),
+    ("presets", ("ppo_jax.presets",)),
+    ("trainer", ("ppo_jax.core.trainer",)),
+    ("host", ("ppo_jax.host",)),
+    ("tools", ("ppo_jax.tools",)),
+    ("commands", (API,)),
+)
+COMMANDS = len(LAYERS) - 1
+
+#: Names of the API module itself that a layer may read from it: the version is a constant
+#: of ``ppo_jax/__init__.py``'s own, imported by nothing, and the package is imported (its
+#: ``__init__`` run) before any module inside it anyway.
+API_CONSTANTS = frozenset({"__version__"})
 
 #: Lines a module may have (data tables and tests excepted).
 MAX_LINES = 450
@@ -41,29 +64,8 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _imports(name: str, path: Path) -> list[tuple[str, list[str], int]]:
-    """``(module imported, names taken from it, line)`` for every import of ``path``."""
-    tree = ast.parse(path.read_text())
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    found = []
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found += [(a.name, [], node.lineno) for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join(anchor + ([base] if base else []))
-            for a in node.names:
-                sub = f"{base}.{a.name}"
-                if sub in MODULES:  # `from pkg import module`
-                    found.append((sub, [], node.lineno))
-                else:
-                    found.append((base, [a.name], node.lineno))
-    return [(m, names, line) for m, names, line in found if m.split(".")[0] in PACKAGES]
-
-
-GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
+def _ours(module: str) -> bool:
+    return module.split(".")[0] in PACKAGES
 
 
 def _target(module: str) -> str:
@@ -74,10 +76,125 @@ def _target(module: str) -> str:
     return module
 
 
-def test_the_module_graph_is_read_whole():
-    # the walker sees the layers (a negative control for the checks below)
-    assert {"ppo_jax.host.loop", "ppo_jax.core.trainer", "ppo_jax.algos.base", "envs.native"} <= set(MODULES)
-    assert "ppo_jax.core.trainer" in {_target(m) for m, _, _ in GRAPH["ppo_jax.host.loop"]}
+def _absolute(node: ast.ImportFrom, package: str) -> str:
+    base = node.module or ""
+    if node.level:
+        anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+        base = ".".join(anchor + ([base] if base else []))
+    return base
+
+
+def imports(name: str, source: str, is_package: bool = False) -> list[tuple[str, str | None, int]]:
+    """``(module, name taken from it or None, line)`` for every import of ours in module
+    ``name``'s ``source``, those inside functions too. A name bound to a module of ours
+    (``import ppo_jax``, ``from ppo_jax.algos import base``) is followed to its attribute
+    uses: ``ppo_jax.train(...)`` takes ``train`` from ``ppo_jax``, ``base._x`` takes ``_x``
+    from ``ppo_jax.algos.base``. ``import P`` of a package counts only what is used of it."""
+    tree = ast.parse(source)
+    package = name if is_package else name.rpartition(".")[0]
+    found: list[tuple[str, str | None, int]] = []
+    # local name -> the module of ours it is, for the whole module (scopes are not told apart:
+    # a variable of the same name elsewhere is read as the module too, which errs strict)
+    bound: dict[str, str] = {}
+    counted: dict[str, int] = {}  # local names of `import P` (their lines): recorded by their uses only
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if not _ours(a.name):
+                    continue
+                if "." in a.name:  # an explicit module: `import ppo_jax.host.run`
+                    found.append((a.name, None, node.lineno))
+                else:
+                    counted[a.asname or a.name] = node.lineno  # `import P [as Q]`: what is used of it
+                bound[a.asname or a.name.split(".")[0]] = a.name if a.asname else a.name.split(".")[0]
+        elif isinstance(node, ast.ImportFrom):
+            base = _absolute(node, package)
+            for a in node.names:
+                sub = f"{base}.{a.name}"
+                if sub in MODULES:  # `from pkg import module`
+                    found.append((sub, None, node.lineno))
+                    bound[a.asname or a.name] = sub
+                elif _ours(base):
+                    found.append((base, a.name, node.lineno))
+    parents = {child: parent for parent in ast.walk(tree) for child in ast.iter_child_nodes(parent)}
+    used: set[str] = set()
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Name) and node.id in bound):
+            continue
+        used.add(node.id)
+        module, chain = bound[node.id], node
+        while isinstance(parents.get(chain), ast.Attribute) and parents[chain].value is chain:
+            chain = parents[chain]
+            if f"{module}.{chain.attr}" in MODULES:
+                module = f"{module}.{chain.attr}"
+            else:
+                found.append((module, chain.attr, node.lineno))
+                break
+        else:
+            found.append((module, None, node.lineno))  # the module itself, passed as a value
+    for local in counted.keys() - used:  # `import ppo_jax` never used: the package as a whole
+        found.append((bound[local], None, counted[local]))
+    return [(m, n, line) for m, n, line in found if _ours(m)]
+
+
+def reexports(name: str, source: str, is_package: bool = False) -> dict[str, tuple[str, str | None]]:
+    """What a module binds at its top level from another module of ours:
+    ``{bound name: (module, its name there or None for a module)}`` — its
+    ``from M import X [as Y]`` lines, and for the API the command modules its lazy
+    ``__getattr__`` returns (``ppo_jax.evaluate``, the module of that name)."""
+    tree = ast.parse(source)
+    package = name if is_package else name.rpartition(".")[0]
+    out: dict[str, tuple[str, str | None]] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom):
+            base = _absolute(node, package)
+            for a in node.names:
+                sub = f"{base}.{a.name}"
+                if sub in MODULES:
+                    out[a.asname or a.name] = (sub, None)
+                elif _ours(base):
+                    out[a.asname or a.name] = (base, a.name)
+        elif isinstance(node, ast.FunctionDef) and node.name == "__getattr__":
+            for const in ast.walk(node):
+                if isinstance(const, ast.Constant) and f"{name}.{const.value}" in MODULES:
+                    out[str(const.value)] = (f"{name}.{const.value}", None)
+    return out
+
+
+REEXPORTS = {n: reexports(n, p.read_text(), p.name == "__init__.py") for n, p in MODULES.items()}
+
+
+def resolve(module: str, name: str | None) -> str:
+    """The module of ours that defines ``name`` taken from ``module``: a name a module only
+    re-exports (``from ppo_jax import TrainConfig``) is followed to where it is defined
+    (``ppo_jax.config``)."""
+    module = _target(module)
+    seen = set()
+    while name is not None and name in REEXPORTS.get(module, {}) and (module, name) not in seen:
+        seen.add((module, name))
+        module, name = REEXPORTS[module][name]
+        module = _target(module)
+    return module
+
+
+GRAPH = {name: imports(name, path.read_text(), path.name == "__init__.py") for name, path in MODULES.items()}
+
+
+def layer_of(module: str) -> int:
+    """The index in :data:`LAYERS` of ``module``'s layer (its longest matching prefix)."""
+    matches = [
+        (len(prefix), i)
+        for i, (_, prefixes) in enumerate(LAYERS)
+        for prefix in prefixes
+        if module == prefix or module.startswith(prefix + ".")
+    ]
+    assert matches, f"{module} is in no layer of LAYERS"
+    return max(matches)[1]
+
+
+def edges(graph: dict[str, list[tuple[str, str | None, int]]]) -> dict[str, list[str]]:
+    """``{module: the modules it imports}``, every name resolved to its defining module."""
+    return {n: sorted({resolve(m, x) for m, x, _ in imps} - {n}) for n, imps in graph.items()}
 
 
 def find_cycle(edges: dict[str, list[str]]) -> list[str] | None:
@@ -99,47 +216,172 @@ def find_cycle(edges: dict[str, list[str]]) -> list[str] | None:
     return next((c for c in (visit(n, []) for n in edges) if c), None)
 
 
+def private_imports(graph: dict[str, list[tuple[str, str | None, int]]]) -> list[str]:
+    """Each private (``_x``, not dunder) name a module takes from another module."""
+    return [
+        f"{name}:{line} takes {x} from {resolve(module, x)}"
+        for name, imps in graph.items()
+        for module, x, line in imps
+        if x and x.startswith("_") and not x.startswith("__") and resolve(module, x) != name
+    ]
+
+
+def upward_imports(graph: dict[str, list[tuple[str, str | None, int]]]) -> list[str]:
+    """Each import of a module of a later layer than the importer's."""
+    return [
+        f"{name}:{line} ({LAYERS[layer_of(name)][0]}) imports {target} ({LAYERS[layer_of(target)][0]})"
+        for name, imps in graph.items()
+        for module, x, line in imps
+        if layer_of(target := resolve(module, x)) > layer_of(name) and not (target == API and x in API_CONSTANTS)
+    ]
+
+
+def through_the_api(graph: dict[str, list[tuple[str, str | None, int]]]) -> list[str]:
+    """Each name a module below the commands takes from the public API module (other than its
+    submodules and :data:`API_CONSTANTS`): the API imports every layer, so such an import
+    reaches whatever it re-exports and works only once ``ppo_jax/__init__.py`` got that far."""
+    return [
+        f"{name}:{line} takes {x or 'the package'} from {API} (import it from {resolve(module, x)})"
+        for name, imps in graph.items()
+        if layer_of(name) < COMMANDS
+        for module, x, line in imps
+        if module == API and x not in API_CONSTANTS
+    ]
+
+
+def long_modules(sources: dict[str, str]) -> list[str]:
+    """Each of ``{path: source}`` over :data:`MAX_LINES` lines, :data:`TABLES` excepted."""
+    return [
+        f"{p}: {n} lines"
+        for p, text in sources.items()
+        if (n := len(text.splitlines())) > MAX_LINES and p not in TABLES
+    ]
+
+
+def _with(graph: dict[str, list], name: str, source: str) -> dict[str, list]:
+    """``graph`` with ``source``'s imports added to module ``name``'s (a synthetic change)."""
+    return {**graph, name: [*graph.get(name, []), *imports(name, source, name in ("envs", API))]}
+
+
+def test_the_module_graph_is_read_whole():
+    # the walker sees the layers and follows names to where they are defined
+    assert {"ppo_jax.host.loop", "ppo_jax.core.trainer", "ppo_jax.algos.base", "envs.native"} <= set(MODULES)
+    assert "ppo_jax.core.trainer" in edges(GRAPH)["ppo_jax.host.loop"]
+    assert resolve(API, "TrainConfig") == "ppo_jax.config" and resolve(API, "train") == "ppo_jax.host.run"
+    assert resolve(API, "evaluate") == "ppo_jax.evaluate"  # the lazy __getattr__ of a command
+    assert resolve(API, "__version__") == API and resolve("envs", "wrap_for_training") == "envs.wrappers"
+    # `import ppo_jax` counts what is used of it: tools/export.py reads the version only
+    assert ("ppo_jax", "__version__") in {(m, x) for m, x, _ in GRAPH["ppo_jax.tools.export"]}
+    assert (API, None) not in {(m, x) for m, x, _ in GRAPH["ppo_jax.tools.export"]}
+
+
+def test_every_module_is_in_one_layer_and_the_commands_are_the_top_level_only():
+    for name in MODULES:
+        layer = layer_of(name)
+        if layer == COMMANDS:
+            assert name == API or name.count(".") == 1, f"{name} is a module of a subpackage: give it a layer"
+    assert layer_of("ppo_jax.core.gae") < layer_of("ppo_jax.algos.ppo") < layer_of("ppo_jax.core.trainer")
+
+
 def test_the_cycle_finder_finds_a_cycle():
     assert find_cycle({"a": ["b"], "b": ["c"], "c": ["a"], "d": ["a"]}) in (["a", "b", "c", "a"], ["b", "c", "a", "b"])
     assert find_cycle({"a": ["b", "c"], "b": ["c"], "c": []}) is None
 
 
 def test_no_import_cycle():
-    # the package's __init__ (the public API) imports the layers; every module imports it first
-    edges = {n: sorted({_target(m) for m, _, _ in imps} - {n, "ppo_jax"}) for n, imps in GRAPH.items()}
-    cycle = find_cycle(edges)
+    cycle = find_cycle(edges(GRAPH))
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
 
+def test_a_cycle_through_the_api_or_between_core_and_algos_is_found():
+    # envs taking TrainConfig through the API closes envs -> config -> envs
+    cycle = find_cycle(edges(_with(GRAPH, "envs", "from ppo_jax import TrainConfig\n")))
+    assert cycle is not None and "ppo_jax.config" in cycle and "envs" in cycle
+    # the same, through `import ppo_jax` and an attribute in a function
+    cycle = find_cycle(edges(_with(GRAPH, "envs", "import ppo_jax\ndef f():\n    return ppo_jax.TrainConfig\n")))
+    assert cycle is not None and "ppo_jax.config" in cycle
+    # an update rule running the trainer closes algos -> core.trainer -> algos
+    cycle = find_cycle(edges(_with(GRAPH, "ppo_jax.algos.base", "from ppo_jax.core import trainer\n")))
+    assert cycle is not None and {"ppo_jax.algos.base", "ppo_jax.core.trainer"} <= set(cycle)
+
+
 def test_no_module_imports_private_names_of_another():
-    private = [
-        f"{name}:{line} takes {n} from {module}"
-        for name, imps in GRAPH.items()
-        for module, names, line in imps
-        for n in names
-        if n.startswith("_") and not n.startswith("__") and _target(module) != name
-    ]
+    private = private_imports(GRAPH)
     assert not private, "\n".join(private)
 
 
+def test_a_private_name_taken_from_another_module_is_found():
+    for source in (
+        "from ppo_jax.core.trainer import _chunk\n",
+        "from ppo_jax.core import trainer\nx = trainer._chunk\n",  # through the module's attribute
+        "from ppo_jax import _host_devices\n",  # the API's own private helper
+        "import ppo_jax\nppo_jax._configure_cpu_backend()\n",
+    ):
+        assert private_imports({"ppo_jax.host.fake": imports("ppo_jax.host.fake", source)}), source
+    public = "from ppo_jax.core.trainer import make_train\nimport ppo_jax\nv = ppo_jax.__version__\n"
+    assert not private_imports({"ppo_jax.host.fake": imports("ppo_jax.host.fake", public)})
+
+
 def test_each_layer_imports_only_the_layers_below_it():
-    wrong = []
-    for name, imps in GRAPH.items():
-        layer = next((p for p in sorted(ALLOWED, key=len, reverse=True) if name == p or name.startswith(p + ".")), None)
-        if layer is None:
-            continue  # the commands, the tools and the package's API may import any layer
-        for module, _, line in imps:
-            target = _target(module)
-            if target != "ppo_jax" and not any(target == a or target.startswith(a + ".") for a in ALLOWED[layer]):
-                wrong.append(f"{name}:{line} imports {target}")
+    wrong = upward_imports(GRAPH)
     assert not wrong, "\n".join(wrong)
 
 
+def test_an_upward_import_is_found():
+    upward = {
+        "ppo_jax.core.networks": "from ppo_jax.algos.base import Samples\n",  # core's parts below algos
+        "ppo_jax.algos.ppo": "from ppo_jax.core.trainer import make_train\n",  # algos below the trainer
+        "ppo_jax.algos.a2c": "def f():\n    from ppo_jax.config import TrainConfig\n",  # algos below config
+        "ppo_jax.config": "from ppo_jax.presets import preset\n",
+        "ppo_jax.core.trainer": "from ppo_jax.host.files import write_atomic\n",
+        "ppo_jax.host.loop": "from ppo_jax.tools import plot\n",
+        "ppo_jax.tools.scoring": "from ppo_jax.cli import parse_command\n",
+        "envs.wrappers": "from ppo_jax import TrainConfig\n",  # through the API: resolved to config
+        "envs.base": "import ppo_jax\ndef f(c):\n    return ppo_jax.train(c)\n",  # to host.run
+        "ppo_jax.host.run": "from ppo_jax import evaluate\n",  # the lazy command module
+    }
+    for name, source in upward.items():
+        assert upward_imports({name: imports(name, source)}), f"{name}: {source}"
+    downward = {
+        "ppo_jax.algos.ppo": "from ppo_jax.core import losses\n",
+        "ppo_jax.core.trainer": "from ppo_jax import algos\nfrom ppo_jax.config import TrainConfig\n",
+        "ppo_jax.tools.export": "import ppo_jax\nv = ppo_jax.__version__\n",
+        "ppo_jax.train": "import ppo_jax\nppo_jax.evaluate\n",
+    }
+    for name, source in downward.items():
+        assert not upward_imports({name: imports(name, source)}), f"{name}: {source}"
+
+
+def test_no_layer_takes_names_through_the_public_api():
+    wrong = through_the_api(GRAPH)
+    assert not wrong, "\n".join(wrong)
+
+
+def test_a_name_taken_through_the_public_api_is_found():
+    # host.loop may import the config, but not as the API's re-export (the layer rule passes it)
+    for source in (
+        "from ppo_jax import TrainConfig\n",
+        "import ppo_jax\ndef f():\n    return ppo_jax.TrainConfig\n",
+        "import ppo_jax as api\napi.TrainConfig\n",
+        "import ppo_jax\n",  # the whole package
+    ):
+        graph = {"ppo_jax.host.loop": imports("ppo_jax.host.loop", source)}
+        assert through_the_api(graph), source
+        assert not upward_imports(graph) or source == "import ppo_jax\n"
+    fine = "from ppo_jax import algos\nimport ppo_jax\nv = ppo_jax.__version__\nppo_jax.algos.get\n"
+    assert not through_the_api({"ppo_jax.host.loop": imports("ppo_jax.host.loop", fine)})
+    # the commands are the API's own layer
+    assert not through_the_api({"ppo_jax.train": imports("ppo_jax.train", "from ppo_jax import TrainConfig\n")})
+
+
 def test_no_module_is_longer_than_the_limit():
-    sources = [*MODULES.values(), *sorted((ROOT / "scripts").glob("*.py"))]
-    long = [
-        f"{p.relative_to(ROOT)}: {n} lines"
-        for p in sources
-        if (n := len(p.read_text().splitlines())) > MAX_LINES and str(p.relative_to(ROOT)) not in TABLES
-    ]
+    paths = [*MODULES.values(), *sorted((ROOT / "scripts").glob("*.py"))]
+    long = long_modules({str(p.relative_to(ROOT)): p.read_text() for p in paths})
     assert not long, "\n".join(long)
+
+
+def test_a_module_over_the_limit_is_found():
+    at, over = "x = 1\n" * MAX_LINES, "x = 1\n" * (MAX_LINES + 1)
+    assert long_modules({"ppo_jax/host/fake.py": over}) == [f"ppo_jax/host/fake.py: {MAX_LINES + 1} lines"]
+    assert not long_modules({"ppo_jax/host/fake.py": at})
+    assert not long_modules({next(iter(TABLES)): over})  # the table's exception, and only it

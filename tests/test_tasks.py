@@ -144,15 +144,24 @@ def test_a_task_path_that_does_not_resolve_says_what_to_give(tmp_path):
         ppo_jax.TrainConfig(env=missing)  # a config named in code imports its task to check it
 
 
-def test_the_example_is_found_by_its_path_and_registered_by_name():
+@pytest.fixture
+def puck_by_name():
+    """A task name free in the registry, and taken out of it again after the test: the registry
+    is process-wide, and a name left there would change what later tests see (envs.names())."""
+    assert "puck-by-name" not in envs.names()
+    yield "puck-by-name"
+    envs._REGISTRY.pop("puck-by-name", None)  # envs has no public unregister
+
+
+def test_the_example_is_found_by_its_path_and_registered_by_name(puck_by_name):
     assert envs.canonical(PUCK) == PUCK
     cls = envs.get_class(PUCK)
     assert PUCK in envs.names()  # registered under its path once imported
     assert cls.__name__ == "Puck" and "examples" in sys.modules[cls.__module__].__file__
-    envs.register("puck-by-name", cls)
-    assert envs.make("puck-by-name", backend="native").observation_size == 6
+    envs.register(puck_by_name, cls)
+    assert envs.make(puck_by_name, backend="native").observation_size == 6
     with pytest.raises(ValueError, match="already registered"):
-        envs.register("puck-by-name", Hopper)
+        envs.register(puck_by_name, Hopper)
 
 
 def rollout(task: envs.Env, keys: jax.Array, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
