@@ -15,6 +15,10 @@ from typing import Any
 
 import pytest
 
+# One cache for the whole session, shared by pytest-xdist's two workers (pyproject.toml's addopts)
+# and the subprocesses: a program one worker compiled is read by the other. JAX writes an entry
+# in place, not atomically; an entry read while the other process still writes it fails to
+# decompress, which JAX reports as a warning before compiling the program again.
 os.environ.setdefault("PPO_JAX_CACHE", str(Path.home() / ".cache" / "ppo_jax" / "xla-tests"))
 
 import ppo_jax  # noqa: E402, F401  (first: its process-wide XLA settings, see ppo_jax/__init__.py)

@@ -279,34 +279,35 @@ def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
     keys = jax.random.split(jax.random.PRNGKey(6), n)
     actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(7), (steps, n, 17), minval=-0.4, maxval=0.4))
 
-    def rollout(t):
-        s = jax.jit(jax.vmap(t.reset))(keys)
+    reset, step = jax.jit(jax.vmap(task.reset)), jax.jit(jax.vmap(task.step))  # compiled once, used again below
+
+    def rollout():
+        s = reset(keys)
         start = jax.device_get(s)
-        step = jax.jit(jax.vmap(t.step))
         out = []
         for a in actions:
             s = step(s, a)
             out.append(jax.device_get(s))
         return start, out
 
-    start, ours = rollout(task)
+    start, ours = rollout()
     (pooled,) = phys._pool[n]  # the one Batch of n simulations: it did the reset and every step
     assert pooled.persistent and pooled.nsim == n
 
     fresh = envs.make("humanoid", backend="native")
     assert n not in fresh.physics._pool
     s = start
-    step = jax.jit(jax.vmap(fresh.step))
+    fresh_step = jax.jit(jax.vmap(fresh.step))
     for t, a in enumerate(actions):
-        s = jax.device_get(step(s, a))
+        s = jax.device_get(fresh_step(s, a))
         for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(ours[t])[0], jax.tree.leaves(s), strict=True):
             np.testing.assert_array_equal(x, y, err_msg=f"step {t}: {jax.tree_util.keystr(path)}")
     assert n in fresh.physics._pool and fresh.physics._pool[n][0] is not pooled
 
     # As in training, where the auto-reset's refresh resets the pool's states between two steps of
     # the running ones: the pooled batch resets N other states, then steps mid-episode ones.
-    jax.block_until_ready(jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.PRNGKey(8), n)))
-    again = jax.device_get(jax.jit(jax.vmap(task.step))(ours[1], actions[2]))
+    jax.block_until_ready(reset(jax.random.split(jax.random.PRNGKey(8), n)))
+    again = jax.device_get(step(ours[1], actions[2]))
     assert phys._pool[n] == [pooled]
     jax.tree.map(np.testing.assert_array_equal, again, ours[2])
 
@@ -347,8 +348,9 @@ def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
     action = jnp.full((3, 6), 0.3)
     both = jax.device_get(jax.jit(jax.vmap(lambda k: env.step(env.reset(k), action)))(keys))
     assert calls == [6], calls
+    one_seed = jax.jit(lambda k: env.step(env.reset(k), action))  # compiled once for both seeds
     for i in range(2):
-        alone = jax.device_get(jax.jit(lambda k: env.step(env.reset(k), action))(keys[i]))
+        alone = jax.device_get(one_seed(keys[i]))
         np.testing.assert_array_equal(both.obs[i], alone.obs)
 
 

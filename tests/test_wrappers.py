@@ -94,15 +94,16 @@ def test_resets_draw_new_initial_states(trajectory):
 
 def test_refresh_redraws_exactly_the_used_reset_states():
     env = envs.wrap_for_training(Counter(), 64)
+    step, refresh = jax.jit(env.step), jax.jit(env.refresh)  # each compiled once (a new jax.jit traces again)
     s = jax.jit(env.reset)(jax.random.PRNGKey(1))
     for _ in range(2):  # episodes that terminate after 2 steps end here; the limit is 5
-        s = jax.jit(env.step)(s, jnp.zeros((64, 1)))
+        s = step(s, jnp.zeros((64, 1)))
     ended, before = np.asarray(s.completed), s.inner.pool
     np.testing.assert_array_equal(np.asarray(s.inner.used), ended)
     assert 0 < ended.sum() < 64
     # Each ended episode restarted from its pool entry.
     np.testing.assert_array_equal(np.asarray(s.obs)[ended], np.asarray(before.obs)[ended])
-    after = jax.jit(env.refresh)(s).inner
+    after = refresh(s).inner
     assert not np.asarray(after.used).any()
     new_phys, old_phys = np.asarray(after.pool.inner.physics), np.asarray(before.inner.physics)
     np.testing.assert_array_equal(new_phys[~ended], old_phys[~ended])  # untouched where unused
@@ -111,7 +112,7 @@ def test_refresh_redraws_exactly_the_used_reset_states():
     np.testing.assert_array_equal(new_ids[~ended], old_ids[~ended])
     np.testing.assert_array_equal(np.asarray(after.pool.steps), 0)
     # With nothing used, a refresh changes no reset state.
-    again = jax.jit(env.refresh)(jax.jit(env.refresh)(s)).inner.pool
+    again = refresh(refresh(s)).inner.pool
     for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(after.pool), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
