@@ -321,15 +321,17 @@ _PHYSICS_KINDS: dict[str, type] = {"solver": str, "iterations": int, "ls_iterati
 
 
 def _option_kinds(cls: type) -> dict[str, tuple[type, Any]]:
-    """``{option: (kind, default)}`` for the options whose values must be of one kind: ``float``
-    (a number; the default is an int or float), ``int`` (a whole number) or ``str``; a
-    physics option's default is ``None``."""
+    """``{option: (kind, default)}`` for the options whose values must be of one kind: ``bool``
+    (True or False), ``float`` (a number; the default is an int or float), ``int`` (a whole
+    number) or ``str``; a physics option's default is ``None``."""
     kinds: dict[str, tuple[type, Any]] = {}
     for p in inspect.signature(cls.__init__).parameters.values():
         d = p.default
-        if isinstance(d, bool) or d is inspect.Parameter.empty:
+        if d is inspect.Parameter.empty:
             continue
-        if isinstance(d, (int, float)):
+        if isinstance(d, bool):
+            kinds[p.name] = (bool, d)
+        elif isinstance(d, (int, float)):
             kinds[p.name] = (float, d)
         elif isinstance(d, str):
             kinds[p.name] = (str, d)
@@ -353,6 +355,8 @@ def check_options(name: str, overrides: Mapping[str, Any]) -> None:
         kind, default = kinds[option]
         if kind is str:
             ok, what = isinstance(value, str), "a word"
+        elif kind is bool:  # a word such as 'False' would be truthy in the task's constructor
+            ok, what = isinstance(value, bool), "True or False"
         else:
             number = isinstance(value, (int, float)) and not isinstance(value, bool)
             ok = number and (kind is float or float(value).is_integer())

@@ -3,12 +3,14 @@ parsing (``--flag``/``--no-flag`` booleans), and the persistent compilation cach
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
 import types
 import typing
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -96,3 +98,18 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@contextlib.contextmanager
+def plain_warnings() -> Iterator[None]:
+    """Inside, a warning (a damaged checkpoint skipped, a cut ``metrics.csv`` row) is printed as
+    one ``warning: ...`` line on stderr, as the commands print their errors, not with the
+    source line Python's default shows."""
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        print(f"warning: {message}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")
+        warnings.showwarning = show
+        yield

@@ -77,8 +77,9 @@ class TrainConfig:
     the compiled program: several times faster on a CPU, and Gymnasium's physics exactly) or
     ``auto``: native where JAX sees only a CPU, mjx on an accelerator (a run resolves it when
     it starts, says which and why, and saves the resolved one in its ``config.json``)."""
-    env_kwargs: dict[str, int | float | str] = field(default_factory=dict)
-    """Overrides of the task's constructor options, e.g. ``{"iterations": 2}``."""
+    env_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)
+    """Overrides of the task's constructor options: ``--env-kwargs iterations 2 terminate_when_unhealthy False``
+    on the command line, ``{"iterations": 2}`` in Python."""
     episode_length: int | None = None
     """Time limit in steps; ``None`` uses the task's Gymnasium limit."""
     seed: int = 0

@@ -34,7 +34,7 @@ from typing import Annotated, Any
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.cli import make_callable, parse_command, plain_warnings
 from ppo_jax.host.files import write_atomic
 from ppo_jax.tools.scoring import Score, Scorer, evaluate, make_gymnasium_env, play_gymnasium
 
@@ -93,6 +93,11 @@ def _render_video(args: EvalArgs) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    with plain_warnings():  # a skipped damaged checkpoint is one 'warning: ...' line
+        return _main(argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from ppo_jax.host.checkpoint import CheckpointError
     from ppo_jax.tools.gl import VideoError
 

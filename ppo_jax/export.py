@@ -23,7 +23,7 @@ from typing import Annotated
 import tyro
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
-from ppo_jax.cli import make_callable, parse_command
+from ppo_jax.cli import make_callable, parse_command, plain_warnings
 from ppo_jax.config import TrainConfig
 from ppo_jax.tools.export import (
     DEFAULT_NAME,
@@ -72,6 +72,11 @@ class ExportArgs:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    with plain_warnings():  # a skipped damaged checkpoint is one 'warning: ...' line
+        return _main(argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from ppo_jax.host.checkpoint import CheckpointError
 
     args = parse_command(ExportArgs, argv)

@@ -178,6 +178,10 @@ def damage(step):
             f.write('{"tree_metadata": {')
     elif how == "item":
         shutil.rmtree(item)
+    elif how == "empty":  # every file of the step cut to nothing, its checkpoint record included
+        for f in glob.glob(os.path.join(directory, str(step), "**"), recursive=True):
+            if os.path.isfile(f):
+                os.truncate(f, 0)
 
 damage(3)
 ck = Checkpointer(directory, read_only=True)
@@ -196,7 +200,7 @@ print(json.dumps({"step": step, "same": same, "all_damaged": everything}))
 """
 
 
-@pytest.mark.parametrize("how", ["truncate", "delete", "json", "item"])
+@pytest.mark.parametrize("how", ["truncate", "delete", "json", "item", "empty"])
 def test_a_damaged_newest_step_falls_back_to_the_previous_one_quietly(how, tmp_path, subprocess_env):
     directory = tmp_path / "c"
     out = subprocess.run(

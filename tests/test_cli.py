@@ -83,6 +83,24 @@ def test_a_bad_env_kwargs_option_is_refused_before_the_run_directory(kwargs, pat
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_true_or_false_option_takes_true_or_false_and_no_word():
+    """``--env-kwargs OPTION False`` reaches the task as False (the word 'False' would be truthy
+    in its constructor: HalfCheetah would keep x in its observation, 18 numbers instead of 17)."""
+    import envs
+    from ppo_jax.train import parse
+
+    option = "exclude_current_positions_from_observation"
+    argv = ["--env", "halfcheetah", "--backend", "native", "--env-kwargs", option]
+    cfg = parse([*argv, "False"], log=lambda _: None)
+    assert cfg.env_kwargs == {option: False}
+    assert envs.make("halfcheetah", backend="native", **cfg.env_kwargs).observation_size == 18
+    for word in ("maybe", "false"):
+        with pytest.raises(
+            ValueError, match=rf"takes True or False for option {option} \(default True\), not '{word}'"
+        ):
+            parse([*argv, word], log=lambda _: None)
+
+
 def test_bad_input_from_a_shell_exits_2_with_the_message_alone(subprocess_env):
     out = cli(["--env", "nosuchtask"], subprocess_env, timeout=120)
     assert out.returncode == 2

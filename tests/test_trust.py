@@ -111,6 +111,20 @@ def test_evaluate(trained, tmp_path, capsys):
     assert marker.exists() and "(mjx), 2 episodes" in capsys.readouterr().out
 
 
+def test_evaluate_in_gymnasium_refuses_a_task_of_ones_own_before_importing_it(trained, tmp_path, capsys):
+    """Gymnasium has no twin of a task of one's own: the default backend says so and names the
+    backends that score it, without importing the file, with or without --trust-task."""
+    from ppo_jax.evaluate import main
+
+    run, path, marker = shared_run(trained, tmp_path)
+    for trust in ([], ["--trust-task"]):
+        assert main([str(run), "--episodes", "2", *trust]) == 2
+        err = capsys.readouterr().err
+        assert "no Gymnasium counterpart" in err and "--backend mjx or --backend native" in err, err
+        assert ("--trust-task" in err) == (not trust), err  # the hint where the file would not be imported
+        assert not marker.exists(), "the task file ran"
+
+
 def test_export(trained, tmp_path, capsys):
     from ppo_jax.export import main
 

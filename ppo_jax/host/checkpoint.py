@@ -33,6 +33,7 @@ to :class:`Checkpointer`, or else to :func:`warnings.warn` as a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import re
@@ -40,7 +41,7 @@ import sys
 import threading
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -150,17 +151,36 @@ def _install_loop_filter() -> None:
 
         hook._ppo_jax_closed_loop_filter = True  # type: ignore[attr-defined]
         sys.unraisablehook = hook
+        logging.getLogger("asyncio").addFilter(_UnretrievedRead())
 
 
-class _DropRecord(logging.Filter):
-    """Drops the log records whose message starts with ``prefix``."""
-
-    def __init__(self, prefix: str):
-        super().__init__()
-        self.prefix = prefix
+class _UnretrievedRead(logging.Filter):
+    """Drops asyncio's ``Task exception was never retrieved`` for a tensorstore read of a failed
+    restore (the sibling reads of the one that failed, collected later): the restore has
+    reported the damage already. Every other asyncio record passes."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith(self.prefix)
+        exc = record.exc_info[1] if record.exc_info else None
+        unretrieved = str(record.msg).startswith("Task exception was never retrieved")
+        return not (unretrieved and exc is not None and "tensorstore_spec" in str(exc))
+
+
+class _DropAll(logging.Filter):
+    """Drops every record: orbax's own lines about a step it cannot read (``ERROR:absl:Failed to
+    json parse ...``), which the restore reports itself, in one message that says what to do."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return False
+
+
+@contextlib.contextmanager
+def _quiet_orbax() -> Iterator[None]:
+    quiet, logger = _DropAll(), logging.getLogger("absl")
+    logger.addFilter(quiet)
+    try:
+        yield
+    finally:
+        logger.removeFilter(quiet)
 
 
 class Checkpointer:
@@ -195,14 +215,12 @@ class Checkpointer:
             read_only=read_only,
             enable_async_checkpointing=False,
         )
-        quiet = _DropRecord("Given directory is read only")  # orbax's note that read_only is read_only
-        logging.getLogger("absl").addFilter(quiet)
-        try:
+        # Quiet: orbax notes that a read-only manager is read-only, and logs the records of
+        # damaged steps it reads here, which a restore reports itself.
+        with _quiet_orbax():
             self._manager = ocp.CheckpointManager(
                 self.directory, options=options, item_handlers=ocp.StandardCheckpointHandler()
             )
-        finally:
-            logging.getLogger("absl").removeFilter(quiet)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -277,6 +295,10 @@ class Checkpointer:
 
     def restore_latest(self, template: Any, *, fill: Any = None) -> tuple[int, Any]:
         """``(step, state)`` of the newest step that can be read; see :meth:`restore`."""
+        with _quiet_orbax():
+            return self._restore_latest(template, fill)
+
+    def _restore_latest(self, template: Any, fill: Any) -> tuple[int, Any]:
         steps = sorted(self._manager.all_steps(), reverse=True)
         if not steps:
             raise CheckpointError(f"no checkpoint in {self.directory}{self._never_saved()}")
@@ -304,6 +326,10 @@ class Checkpointer:
         return "; was the run saved (it saves at the end)?"
 
     def _restore_step(self, template: Any, step: int, fill: Any) -> Any:
+        with _quiet_orbax():
+            return self._read_step(template, step, fill)
+
+    def _read_step(self, template: Any, step: int, fill: Any) -> Any:
         where = self.directory / str(step)
         _install_loop_filter()
         try:

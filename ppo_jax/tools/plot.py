@@ -86,7 +86,7 @@ class Curve:
 
     @property
     def name(self) -> str:
-        return self.run_dir.name
+        return self.run_dir.resolve().name  # `plot .` names the run, not '.'
 
 
 def _cumulative_wall(wall: np.ndarray) -> np.ndarray:

@@ -137,9 +137,18 @@ def evaluate(
     if isinstance(run, (str, Path)):
         if not (Path(run) / "config.json").is_file():
             raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
-        saved = TrainConfig.load(Path(run) / "config.json", trust_task=trust_task)
-        if backend == "gymnasium":
-            envs.gymnasium_id(saved.env)  # a task without a Gymnasium twin is refused before it is loaded
+        saved = TrainConfig.load(Path(run) / "config.json")  # imports nothing, trusted or not
+        if backend == "gymnasium" and saved.env not in envs.GYMNASIUM_IDS:
+            # A task without a Gymnasium twin is refused before it is loaded (a task's file unimported).
+            hint = (
+                "; its file or module is imported only with --trust-task (or --env the same path)"
+                if envs.is_path(saved.env) and not trust_task
+                else ""
+            )
+            raise ValueError(
+                f"task {saved.env!r} has no Gymnasium counterpart to score in; score it with --backend mjx or "
+                f"--backend native (our task on that physics){hint}"
+            )
         run = load(run, trust_task=trust_task, metrics=False)
     result = run
     cfg = result.config

@@ -112,7 +112,7 @@ def check_task(task: str) -> None:
 
     if task not in envs.GYMNASIUM_IDS:
         if envs.is_path(task):  # a task of one's own never has a Gymnasium twin: said without importing it
-            what = "is a task of one's own (named by its path), with no Gymnasium counterpart to play in"
+            what = "is a task of one's own (given by its file or module), with no Gymnasium counterpart to play in"
         elif envs.is_mujoco(task):
             what = "has no Gymnasium counterpart to play in"
         else:
