@@ -44,8 +44,11 @@ def test_a_failed_write_leaves_the_previous_file_whole_and_no_temporary_behind(t
 
 
 WRITER = """
-import sys
-from ppo_jax.host.files import write_atomic
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("files", sys.argv[2])  # the module alone: no JAX to import
+files = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(files)
+write_atomic = files.write_atomic
 n = 8 << 20
 print("writing", flush=True)
 i = 0
@@ -65,7 +68,8 @@ def test_a_process_killed_while_writing_leaves_one_whole_version(tmp_path):
         cut = 0
         for _ in range(4 if plain else 6):
             code = WRITER.replace("write_atomic(sys.argv[1], ", "open(sys.argv[1], 'wb').write(") if plain else WRITER
-            proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE, text=True)
+            argv = [sys.executable, "-c", code, str(path), files.__file__]
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
             assert proc.stdout.readline().strip() == "writing"
             time.sleep(0.3 + rng.uniform(0.0, 0.4))
             os.kill(proc.pid, signal.SIGKILL)
