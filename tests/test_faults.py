@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 import ppo_jax
+from ppo_jax.host.checkpoint import committed_steps
 from ppo_jax.host.logs import read_metrics
-from ppo_jax.host.rundir import checkpoint_steps
 from ppo_jax.host.sweep import read_spec
 from ppo_jax.host.sweep import sweep as sweep_runs
 
@@ -39,7 +39,7 @@ ITERATIONS = 100
 
 
 def _saved(runs: list[Path]) -> list[list[int]]:
-    return [checkpoint_steps(r / "checkpoints") for r in runs]
+    return [committed_steps(r / "checkpoints") for r in runs]
 
 
 def _kill_and_resume(

@@ -183,6 +183,16 @@ def _quiet_orbax() -> Iterator[None]:
         logger.removeFilter(quiet)
 
 
+def committed_steps(directory: str | Path) -> list[int]:
+    """The checkpoints under ``directory`` whose write was committed (orbax names a step's
+    directory by its bare number only once it is complete), oldest first; read from the
+    directory alone, without opening a manager."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir())
+
+
 class Checkpointer:
     """Keeps the ``max_to_keep`` newest train states under ``directory``, keyed by iteration.
 
@@ -230,11 +240,10 @@ class Checkpointer:
         return sorted(self._manager.all_steps())
 
     def committed_latest(self) -> int | None:
-        """The newest checkpoint whose write was committed, read from the directory (orbax gives
-        a step's directory its bare number only on commit), not from this manager's record:
-        when a collective fails in the middle of a multi-process save, the two can differ."""
-        steps = [int(p.name) for p in self.directory.iterdir() if p.name.isdigit()] if self.directory.is_dir() else []
-        return max(steps, default=None)
+        """The newest checkpoint whose write was committed, read from the directory
+        (:func:`committed_steps`), not from this manager's record: when a collective fails in
+        the middle of a multi-process save, the two can differ."""
+        return max(committed_steps(self.directory), default=None)
 
     def save(self, step: int, state: Any, metadata: dict[str, Any] | None = None) -> None:
         """Writes ``state`` (and the JSON-able ``metadata``) as checkpoint ``step``."""

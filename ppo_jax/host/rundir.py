@@ -12,6 +12,7 @@ import jax
 
 from ppo_jax.config import STATIC_FIELDS, TRACED_FIELDS, TrainConfig
 from ppo_jax.host import distributed
+from ppo_jax.host.checkpoint import committed_steps
 
 #: The file :func:`writable` writes and removes (one a kill left behind holds no run).
 PROBE = ".ppo_jax_write_test_"
@@ -101,7 +102,7 @@ def open_run_dir(cfg: TrainConfig) -> tuple[Path | None, TrainConfig | None]:
     saved = TrainConfig.load(resume_dir / "config.json")
     check_resumable(saved, cfg)
     writable(resume_dir, "resumed run directory")
-    if not checkpoint_steps(resume_dir / "checkpoints"):
+    if not committed_steps(resume_dir / "checkpoints"):
         if not cfg.restart:
             raise FileNotFoundError(no_checkpoint_message(resume_dir))
         if distributed.is_primary():
@@ -109,14 +110,6 @@ def open_run_dir(cfg: TrainConfig) -> tuple[Path | None, TrainConfig | None]:
         distributed.barrier("ppo_jax: restarted run directory cleared")
         return resume_dir, None
     return resume_dir, saved
-
-
-def checkpoint_steps(directory: Path) -> list[int]:
-    """The committed checkpoints under ``directory`` (orbax names a step's directory by its
-    bare number only once its write is complete), oldest first."""
-    if not directory.is_dir():
-        return []
-    return sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit() and p.is_dir())
 
 
 def no_checkpoint_message(run_dir: Path) -> str:

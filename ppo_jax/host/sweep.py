@@ -31,12 +31,12 @@ from ppo_jax.config import TRACED_FIELDS, TrainConfig
 from ppo_jax.core.evaluator import make_evaluator
 from ppo_jax.core.trainer import AXIS, Trainer, TrainState, device_mesh, make_train, resolve_backend
 from ppo_jax.host import distributed, loop
+from ppo_jax.host.checkpoint import committed_steps
 from ppo_jax.host.files import write_atomic
 from ppo_jax.host.logs import eval_row
 from ppo_jax.host.result import TrainResult
 from ppo_jax.host.rundir import (
     check_dir_name,
-    checkpoint_steps,
     no_checkpoint_message,
     start_over,
     task_label,
@@ -318,7 +318,7 @@ def _check_resumable(runs: Sequence[loop.Run], restart: bool) -> bool:
     bare = [
         r.run_dir
         for r in runs
-        if not checkpoint_steps(r.run_dir / "checkpoints") and not (r.run_dir / loop.DIVERGED).exists()
+        if not committed_steps(r.run_dir / "checkpoints") and not (r.run_dir / loop.DIVERGED).exists()
     ]
     if not bare:
         return True
