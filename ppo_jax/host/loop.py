@@ -294,6 +294,8 @@ def _prepare(
     """``(checkpointers, state, start, diverged, compiled)``: the starting state (logged
     when resumed), each run's ``config.json``, the compiled program."""
     cfg, k = runs[0].config, program.k
+    if not resuming:  # first, so that a run killed while it starts is one --resume finds (not a taken directory)
+        _write_configs(runs)
     checkpointers = [Checkpointer(r.run_dir / "checkpoints", log=log) if r.run_dir is not None else None for r in runs]
     state, start, diverged = _start(program, runs, checkpointers, resuming, log)
     if start:
@@ -303,14 +305,21 @@ def _prepare(
         note = device_change(checkpointers[0].metadata(start), program.devices_per_run)
         if note:
             log(f"note: {note}")
-    for r in runs:  # without the launch settings, which are each process's own
+    if resuming:  # once the checkpoint restored: a refused resume leaves config.json as it was
+        _write_configs(runs)
+    compiled = program.compile(state, [run_keys(r.config.seed)[1] for r in runs])
+    log(compiled.message)
+    return checkpointers, state, start, diverged, compiled
+
+
+def _write_configs(runs: Sequence[Run]) -> None:
+    """Each run's ``config.json``, without the launch settings (each process's own) and the
+    one-off ``restart``."""
+    for r in runs:
         if r.run_dir is not None and distributed.is_primary():
             writable(r.run_dir, "run directory")
             launchless = r.config.replace(restart=False, **dict.fromkeys(distributed.LAUNCH_FIELDS))
             write_atomic(r.run_dir / "config.json", launchless.to_json())
-    compiled = program.compile(state, [run_keys(r.config.seed)[1] for r in runs])
-    log(compiled.message)
-    return checkpointers, state, start, diverged, compiled
 
 
 def train(
