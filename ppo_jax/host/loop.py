@@ -165,12 +165,10 @@ def _start(
     """``(state, iteration, diverged)``: fresh, or every live run's checkpoint at their
     common latest iteration (a run that diverged before: its own latest)."""
     trainer, k = program.trainer, program.k
-    diverged: list[str | None] = [None] * k
-    start = 0
+    start, diverged = 0, [None] * k  # each run's reason for diverging (None: it did not)
     if resuming and all(c is not None for c in checkpointers):
-        for i, r in enumerate(runs):
-            marker = r.run_dir / DIVERGED if r.run_dir is not None else None
-            diverged[i] = marker.read_text().strip() if marker is not None and marker.exists() else None
+        markers = [r.run_dir / DIVERGED if r.run_dir is not None else None for r in runs]
+        diverged = [m.read_text().strip() if m is not None and m.exists() else None for m in markers]
         steps = [c.latest_step() for c in checkpointers]
         alive = [s for s, bad in zip(steps, diverged, strict=True) if not bad]
         missing = [r.run_dir for r, s, bad in zip(runs, steps, diverged, strict=True) if s is None and not bad]
@@ -182,13 +180,11 @@ def _start(
     if start and k == 1:  # one run: its newest readable checkpoint (a damaged newer one is skipped, with a warning)
         start, state = checkpointers[0].restore_latest(trainer.state_shape, fill=fresh[0])
         return program.assemble([state], [runs[0].config]), start, diverged
-    states = []
-    for i in range(k):
-        step = (start if not diverged[i] else checkpointers[i].latest_step()) if start else None
-        if step is not None:
-            states.append(checkpointers[i].restore(trainer.state_shape, step, fill=fresh[i]))
-        else:
-            states.append(fresh[i]())
+    at = [(start if not diverged[i] else checkpointers[i].latest_step()) if start else None for i in range(k)]
+    states = [
+        fresh[i]() if s is None else checkpointers[i].restore(trainer.state_shape, s, fill=fresh[i])
+        for i, s in enumerate(at)
+    ]
     return program.assemble(states, [r.config for r in runs]), start, diverged
 
 
@@ -299,11 +295,9 @@ def _prepare(
     checkpointers = [Checkpointer(r.run_dir / "checkpoints", log=log) if r.run_dir is not None else None for r in runs]
     state, start, diverged = _start(program, runs, checkpointers, resuming, log)
     if start:
-        per_run = " per run" if k > 1 else ""
         new = f"; new values: {', '.join(changes)}" if changes else ""
-        log(f"resumed {home} at iteration {start} ({start * cfg.batch_size:,} env steps{per_run}){new}")
-        note = device_change(checkpointers[0].metadata(start), program.devices_per_run)
-        if note:
+        log(f"resumed {home} at iteration {start} ({start * cfg.batch_size:,} env steps{' per run' * (k > 1)}){new}")
+        if note := device_change(checkpointers[0].metadata(start), program.devices_per_run):
             log(f"note: {note}")
     if resuming:  # once the checkpoint restored: a refused resume leaves config.json as it was
         _write_configs(runs)
@@ -313,13 +307,10 @@ def _prepare(
 
 
 def _write_configs(runs: Sequence[Run]) -> None:
-    """Each run's ``config.json``, without the launch settings (each process's own) and the
-    one-off ``restart``."""
-    for r in runs:
-        if r.run_dir is not None and distributed.is_primary():
-            writable(r.run_dir, "run directory")
-            launchless = r.config.replace(restart=False, **dict.fromkeys(distributed.LAUNCH_FIELDS))
-            write_atomic(r.run_dir / "config.json", launchless.to_json())
+    """Each run's ``config.json``, without the launch settings (each process's own) or ``restart``."""
+    for r in (r for r in runs if r.run_dir is not None and distributed.is_primary()):
+        launchless = r.config.replace(restart=False, **dict.fromkeys(distributed.LAUNCH_FIELDS))
+        write_atomic(writable(r.run_dir, "run directory") / "config.json", launchless.to_json())
 
 
 def train(
