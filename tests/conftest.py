@@ -78,6 +78,65 @@ def tiered(names: list[str], default: tuple[str, ...] = (DEFAULT_TASK,)) -> list
     return [name if name in default else pytest.param(name, marks=pytest.mark.slow) for name in names]
 
 
+# How pytest-xdist's two workers share the suite (``--dist loadgroup``, pyproject.toml's addopts).
+
+#: Seconds the long units of work take (``--durations``, two workers, cold cache), for the
+#: order below: in the slow tier (where a unit holds a slow test) and in the default tier. A
+#: unit not named counts 2 s a test.
+SLOW_TIER_SECONDS: dict[str, float] = {
+    "mjx-humanoid": 250, "mjx-pusher": 220, "test_faults.py": 190, "mjx-humanoidstandup": 130,
+    "mjx-ant": 120, "test_halfcheetah_learns_to_run": 180, "test_native_halfcheetah_learns_to_run": 110,
+    "test_native_training_compiles_once_and_resumes_bit_for_bit": 90, "test_native.py": 300,
+    "test_suite.py": 200, "test_sweep.py": 130, "test_distributed.py": 130, "test_compare.py": 60,
+    "test_the_parallel_preset_learns_alike_on_mjx_and_native": 80, "test_tasks.py": 60, "test_algos.py": 90,
+    "test_crash.py": 60, "test_notebook.py": 40, "mjx-halfcheetah": 60,
+}  # fmt: skip
+DEFAULT_TIER_SECONDS: dict[str, float] = {
+    "mjx-halfcheetah": 60, "test_plot.py": 40, "test_cli.py": 40, "test_bench.py": 30, "test_rundir.py": 30,
+    "test_native.py": 30,
+}  # fmt: skip
+
+#: Tests of a minute or more that share no module fixture: each a unit of its own.
+SOLO = (
+    "test_halfcheetah_learns_to_run",
+    "test_native_halfcheetah_learns_to_run",
+    "test_native_training_compiles_once_and_resumes_bit_for_bit",
+    "test_the_parallel_preset_learns_alike_on_mjx_and_native",
+)
+
+
+def unit(item: pytest.Item) -> str:
+    """The unit of work ``item`` belongs to: the MJX tests of one task (across test_mjx,
+    test_fidelity and test_reset_distribution, so that the task's programs compile on one
+    worker only, ``compiled_task``), a long test alone (``SOLO``), or else its module (whose
+    module fixtures are then built once)."""
+    params = getattr(item, "callspec", None)
+    params = params.params if params else {}
+    if "compiled_task" in item.fixturenames and params.get("backend", "mjx") == "mjx":
+        return f"mjx-{params.get('name', DEFAULT_TASK)}"
+    name = getattr(item, "originalname", item.name)
+    return name if name in SOLO else item.path.name
+
+
+@pytest.hookimpl(trylast=True)  # after ``-m`` has deselected
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Each test marked with its unit (``xdist_group``), and the units ordered longest first
+    (with ``--no-loadscope-reorder`` xdist hands them out in this order), so that no long
+    unit starts last while the other worker runs out of work."""
+    units = [unit(item) for item in items]
+    cost: dict[str, float] = {}
+    slow = {name for item, name in zip(items, units, strict=True) if item.get_closest_marker("slow")}
+    for name in units:
+        cost[name] = cost.get(name, 0.0) + 2.0
+    for name in cost:
+        cost[name] = (SLOW_TIER_SECONDS if name in slow else DEFAULT_TIER_SECONDS).get(name, cost[name])
+    first = {name: i for i, name in reversed(list(enumerate(units)))}
+    order = sorted(range(len(items)), key=lambda i: (-cost[units[i]], first[units[i]], i))
+    for item, name in zip(items, units, strict=True):
+        item.add_marker(pytest.mark.xdist_group(name))
+    items[:] = [items[i] for i in order]
+
+
 @dataclasses.dataclass(frozen=True)
 class CompiledTask:
     """One MJX task and its batched, jitted functions (each compiled on first call).
