@@ -103,3 +103,13 @@ def collect_transitions(env: Any, n: int, stride: int, seed: int, fields: tuple[
         episode_step=np.array([r["t"] for r in rows]),
         before={f: np.stack([r["f"][f] for r in rows]) for f in fields},
     )
+
+
+def replay_step(env: Any, qpos: np.ndarray, qvel: np.ndarray, qacc_warmstart: np.ndarray, action: np.ndarray):
+    """One step of native ``env`` from the given state (its derived fields recomputed there):
+    ``(obs, reward, terminated, scalar info entries)``."""
+    raw = env.unwrapped
+    raw.set_state(qpos, qvel)
+    raw.data.qacc_warmstart[:] = qacc_warmstart
+    obs, reward, terminated, _, info = raw.step(action)
+    return obs, reward, terminated, {k: float(v) for k, v in info.items() if np.ndim(v) == 0}

@@ -81,20 +81,22 @@ def tiered(names: list[str], default: tuple[str, ...] = (DEFAULT_TASK,)) -> list
 # How pytest-xdist's two workers share the suite (``--dist loadgroup``, pyproject.toml's addopts).
 
 #: Seconds the long units of work take (``--durations``, two workers, cold cache), for the
-#: order below: in the slow tier (where a unit holds a slow test) and in the default tier. A
-#: unit not named counts 2 s a test.
+#: order below: in the slow tier (where a unit holds a slow test) and in the default tier. Any
+#: other unit counts 45 s for one MJX task's tests (mostly compiling), 30 s for one native
+#: task's, else 2 s a test.
 SLOW_TIER_SECONDS: dict[str, float] = {
-    "mjx-humanoid": 250, "mjx-pusher": 220, "test_faults.py": 190, "mjx-humanoidstandup": 130,
-    "mjx-ant": 120, "test_halfcheetah_learns_to_run": 180, "test_native_halfcheetah_learns_to_run": 110,
-    "test_native_training_compiles_once_and_resumes_bit_for_bit": 90, "test_native.py": 300,
-    "test_suite.py": 200, "test_sweep.py": 130, "test_distributed.py": 130, "test_compare.py": 60,
-    "test_the_parallel_preset_learns_alike_on_mjx_and_native": 80, "test_tasks.py": 60, "test_algos.py": 90,
-    "test_crash.py": 60, "test_notebook.py": 40, "mjx-halfcheetah": 60,
+    "mjx-humanoidstandup": 190, "mjx-humanoid": 160, "mjx-pusher": 210, "mjx-ant": 280, "mjx-halfcheetah": 60,
+    "test_faults.py": 370, "test_halfcheetah_learns_to_run": 225,
+    "test_the_parallel_preset_learns_alike_on_mjx_and_native": 225, "test_native.py": 200, "test_suite.py": 25,
+    "test_native_halfcheetah_learns_to_run": 100, "test_native_training_compiles_once_and_resumes_bit_for_bit": 70,
+    "test_distributed.py": 250, "test_sweep.py": 225, "test_tasks.py": 100, "test_compare.py": 80,
+    "test_notebook.py": 75, "test_crash.py": 75, "test_algos.py": 80, "test_trainer.py": 270, "test_cli.py": 70,
 }  # fmt: skip
 DEFAULT_TIER_SECONDS: dict[str, float] = {
     "mjx-halfcheetah": 60, "test_plot.py": 40, "test_cli.py": 40, "test_bench.py": 30, "test_rundir.py": 30,
     "test_native.py": 30,
 }  # fmt: skip
+PER_TASK_SECONDS = {"mjx-": 45.0, "native-": 30.0}
 
 #: Tests of a minute or more that share no module fixture: each a unit of its own.
 SOLO = (
@@ -108,12 +110,15 @@ SOLO = (
 def unit(item: pytest.Item) -> str:
     """The unit of work ``item`` belongs to: the MJX tests of one task (across test_mjx,
     test_fidelity and test_reset_distribution, so that the task's programs compile on one
-    worker only, ``compiled_task``), a long test alone (``SOLO``), or else its module (whose
+    worker only, ``compiled_task``), the tests of one task's tiny native run (test_native,
+    test_suite, test_video: ``native_tiny_run``), a long test alone (``SOLO``), or else its module (whose
     module fixtures are then built once)."""
     params = getattr(item, "callspec", None)
     params = params.params if params else {}
     if "compiled_task" in item.fixturenames and params.get("backend", "mjx") == "mjx":
         return f"mjx-{params.get('name', DEFAULT_TASK)}"
+    if "native_tiny_run" in item.fixturenames:
+        return f"native-{params.get('name', DEFAULT_TASK)}"
     name = getattr(item, "originalname", item.name)
     return name if name in SOLO else item.path.name
 
@@ -129,7 +134,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for name in units:
         cost[name] = cost.get(name, 0.0) + 2.0
     for name in cost:
-        cost[name] = (SLOW_TIER_SECONDS if name in slow else DEFAULT_TIER_SECONDS).get(name, cost[name])
+        guess = next((t for prefix, t in PER_TASK_SECONDS.items() if name.startswith(prefix)), cost[name])
+        cost[name] = (SLOW_TIER_SECONDS if name in slow else DEFAULT_TIER_SECONDS).get(name, guess)
     first = {name: i for i, name in reversed(list(enumerate(units)))}
     order = sorted(range(len(items)), key=lambda i: (-cost[units[i]], first[units[i]], i))
     for item, name in zip(items, units, strict=True):
@@ -174,10 +180,10 @@ class CompiledTask:
         return self.start(keys, cast(qpos), cast(qvel), cast(qacc_warmstart), np.bool_(True))
 
 
-def _compile_task(name: str) -> CompiledTask:
+def _compile_task(name: str, **options: Any) -> CompiledTask:
     import envs
 
-    env = envs.make(name, **MJX_OPTIONS.get(name, {}))
+    env = envs.make(name, **{**MJX_OPTIONS.get(name, {}), **options})
     traces = {"start": 0, "step": 0}
 
     def start(key, qpos, qvel, qacc_warmstart, given):
@@ -204,13 +210,15 @@ def _compile_task(name: str) -> CompiledTask:
 
 @pytest.fixture(scope="session")
 def compiled_task() -> Callable[[str], CompiledTask]:
-    """``compiled_task(name)``: the task's :class:`CompiledTask`, built once per session."""
-    cache: dict[str, CompiledTask] = {}
+    """``compiled_task(name, **options)``: the task's :class:`CompiledTask` (with ``MJX_OPTIONS``,
+    overridden by ``options``), built once per session."""
+    cache: dict[tuple, CompiledTask] = {}
 
-    def get(name: str) -> CompiledTask:
-        if name not in cache:
-            cache[name] = _compile_task(name)
-        return cache[name]
+    def get(name: str, **options: Any) -> CompiledTask:
+        key = (name, *sorted(options.items()))
+        if key not in cache:
+            cache[key] = _compile_task(name, **options)
+        return cache[key]
 
     return get
 
@@ -337,6 +345,23 @@ NATIVE_TINY = dict(
     progress=False,
 )
 
+
+@pytest.fixture(scope="session")
+def native_tiny_run(tmp_path_factory) -> Callable[[str], Any]:
+    """``native_tiny_run(name)``: a ``NATIVE_TINY`` run of the task with its run directory,
+    trained once per session (test_native, test_suite, test_video): a native program uses a
+    host callback, so the compilation cache never holds it and each run compiles afresh."""
+    runs: dict[str, Any] = {}
+
+    def get(name: str) -> Any:
+        if name not in runs:
+            out = tmp_path_factory.mktemp(f"native-{name}")
+            runs[name] = ppo_jax.train(TrainConfig(**{**NATIVE_TINY, "env": name, "output_dir": str(out)}))
+        return runs[name]
+
+    return get
+
+
 #: HalfCheetah's throughput layout (the preset before the sample-efficient ones; docs/RESULTS.md),
 #: for the learning tests (test_native, test_mjx).
 THROUGHPUT = dict(
@@ -393,4 +418,3 @@ needs_gl = pytest.mark.skipif(
     ),
     reason="no OpenGL library to render with (install libegl1 libgl1-mesa-dri, or libosmesa6)",
 )
-

@@ -36,9 +36,12 @@ seeds below (the measured worst is in the comment next to it); ``1e-6`` is the f
   has none with the pinned MuJoCo (constraints.txt), but a release that rounds its last bits
   otherwise draws other states (the rollout is chaotic): it may have one or two, below 1e-3.
 - chaos: over 50 steps the HalfCheetah's flips and bounces amplify any difference (native
-  against itself from a state perturbed by 1e-6 differs by up to 1.03 (1 + |R|) in the 50-step
+  against itself from a state perturbed by 1e-6 differs by up to 2.65 (1 + |R|) in the 50-step
   return R), so its per-episode 50-step return is only a sanity bound; its first 10 steps and
-  its mean return over the batch are compared tightly.
+  its mean return over the batch are compared tightly. The Ant's bounces do so within 10 steps:
+  its outliers are counted against native's own, measured in the test (``SPREAD_EPS``).
+
+``scripts/fidelity_spread.py`` measures native against itself on this module's draws.
 """
 
 from __future__ import annotations
@@ -47,10 +50,10 @@ import gymnasium
 import jax
 import numpy as np
 import pytest
-from conftest import tiered
+from conftest import REPO, tiered
 
 import envs
-from envs.reference import collect_transitions, make_native, physics_state
+from envs.reference import collect_transitions, make_native, physics_state, replay_step
 
 TASKS = list(envs.GYMNASIUM_IDS)
 #: The default tier checks HalfCheetah (conftest.DEFAULT_TASK); every task runs with -m slow.
@@ -122,15 +125,15 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
         "info": 6e-6,  # 3.5e-6, x_velocity
     },
     # With elliptic cones on both engines (conftest.MJX_OPTIONS) and Newton 10 / 20: all samples
-    # but ONE_STEP_OUTLIERS (a foot's contact switching within the step, see ONE_STEP_OUTLIER_TOL).
+    # but as many as native has against itself (SPREAD_EPS; a foot's contact switching within the step).
     "ant": {
-        "obs": 2e-3,
-        "reward": 2e-3,
-        "reward_forward": 2e-3,
+        "obs": 2e-3,  # 1.6e-3 outside the outliers (median 2.5e-5); native from 1e-6 perturbations: 1.6e-4
+        "reward": 1e-4,  # 3.9e-5 outside the outliers; native: 2.4e-5
+        "reward_forward": 1e-4,  # 4.1e-5 outside the outliers; native: 2.5e-5
         "reward_ctrl": 1e-6,  # 1.1e-7: a function of the action only
         "reward_contact": 1e-4,  # 4.9e-5, from cfrc_ext
         "reward_survive": 1e-6,  # 0
-        "info": 2e-3,
+        "info": 1e-4,  # positions and velocities; native: 2.5e-5
     },
     "swimmer": {
         "obs": 6e-6,  # 3.5e-6
@@ -193,19 +196,68 @@ ONE_STEP_TOL: dict[str, dict[str, float]] = {
     },
 }
 #: Samples that may exceed ``ONE_STEP_TOL`` (a contact switching on within the step; see the
-#: module docstring), per compared quantity, and the tolerance that holds for them.
-ONE_STEP_OUTLIERS = {"halfcheetah": 2, "humanoidstandup": 6, "ant": 16}
-#: HalfCheetah: mujoco 4.0.1's draw of states (constraints.txt) has none over its tolerances;
-#: mujoco 4.1.0 rounds its last bits otherwise, so the chaotic native rollout draws other states,
-#: one of them a contact where 1e-6 perturbations move native by 2.9e-3: obs 3.4e-4 there (MJX
-#: 3.17.0 and 4.1.0 give the same bits); over seeds 0-6 of both releases, at most one sample a
-#: quantity over, the worst 4.7e-4 (obs) and 1.4e-4 (reward).
+#: module docstring), counted over all the compared quantities, and the tolerance that holds
+#: for them; quantities at ``FLOOR`` get none.
+ONE_STEP_OUTLIERS = {"humanoidstandup": 6}
+#: HalfCheetah: mujoco 4.0.1's draw of states (constraints.txt) has none over its tolerances, and
+#: the test allows none there; mujoco 4.1.0 rounds its last bits otherwise, so the chaotic native
+#: rollout draws other states, one of them a contact where 1e-6 perturbations move native by
+#: 2.9e-3: obs 3.4e-4 there (MJX 3.17.0 and 4.1.0 give the same bits); over seeds 0-6 of both
+#: releases, at most one sample a quantity over, the worst 4.7e-4 (obs) and 1.4e-4 (reward):
+#: two samples are allowed with any other mujoco.
+UNPINNED_OUTLIERS = {"halfcheetah": 2}
 #: HumanoidStandup: at Newton 10 / 20 (the default) the worst are 0.0315 (cvel), 0.0203
 #: (cfrc_ext), 0.0186 (qvel); at 4 / 8 they were 0.119 (cfrc_ext), 0.114 (cvel), 0.080 (qvel).
-#: Ant (elliptic cones on both, Newton 10 / 20): 14 samples over its tolerances on the observation
-#: (qvel where a foot's contact switches on within the step), one (42) on the reward; the worst
-#: 0.045 (obs), 0.025 (reward). With the file's pyramidal cones, 1.39 and 0.16 (conftest.MJX_OPTIONS).
-ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05, "ant": 0.06}
+#: Ant (elliptic cones on both, Newton 10 / 20): 20 samples over its tolerances (a foot's contact
+#: switching on within the step), the worst 0.045 (obs), 0.025 (reward); with the file's pyramidal
+#: cones, 1.39 and 0.16 (conftest.MJX_OPTIONS). Its outliers are counted against native's own
+#: (``SPREAD_EPS``): from states perturbed by 2.5e-5, native has 30-40 samples over the same
+#: tolerances, the worst 0.09 (obs), 0.029 (reward).
+ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05}
+
+
+def sample_errors(ours, ref) -> np.ndarray:
+    """``|ours - ref| / (1 + |ref|)`` entry by entry (``inf`` where ``ours`` is not finite)."""
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, (ours.shape, ref.shape)
+    return np.where(np.isfinite(ours), np.abs(ours - ref) / (1.0 + np.abs(ref)), np.inf)
+
+
+def count_over(checks) -> int:
+    """The samples over a tolerance in ``checks`` (as :func:`check_samples` takes them), each counted once."""
+    over = [sample_errors(a, b).reshape(len(b), -1).max(1) > tol for a, b, tol in checks.values()]
+    return int(np.logical_or.reduce(over).sum())
+
+
+def native_one_step_spread(name: str, env, native, eps: float, checks) -> tuple[int, float]:
+    """Native against itself, one step from each of ``native``'s states as recorded and perturbed
+    by uniform noise of ``eps`` on ``qpos`` and ``qvel``, compared as ``checks`` compares MJX:
+    the samples over a tolerance, and the worst error."""
+    rng = np.random.default_rng(SEED)
+    pairs = []
+    for i in range(len(native.action)):
+        q, v, w, a = native.qpos[i], native.qvel[i], native.qacc_warmstart[i], native.action[i]
+        moved = replay_step(env, q + rng.uniform(-eps, eps, q.shape), v + rng.uniform(-eps, eps, v.shape), w, a)
+        pairs.append((moved, replay_step(env, q, v, w, a)))
+    values = {}
+    for side in (0, 1):
+        obs = np.stack([p[side][0] for p in pairs])
+        values[side] = {**obs_parts(name, obs), "reward": np.array([p[side][1] for p in pairs])}
+        for k in pairs[0][side][3]:
+            values[side][k if k.startswith("reward_") else f"info {k}"] = np.array([p[side][3][k] for p in pairs])
+    own = {k: (values[0][k], values[1][k], tol) for k, (_, _, tol) in checks.items()}
+    worst = max(float(sample_errors(a, b).max()) for a, b, _ in own.values())
+    return count_over(own), worst
+
+
+def one_step_outliers(name: str) -> int:
+    """The samples of task ``name`` allowed over ``ONE_STEP_TOL`` with the installed mujoco."""
+    import mujoco
+
+    pins = (REPO / "constraints.txt").read_text().splitlines()
+    pinned = f"mujoco=={mujoco.__version__}" in pins  # the release the tolerances are measured with
+    return ONE_STEP_OUTLIERS.get(name, 0) + (0 if pinned else UNPINNED_OUTLIERS.get(name, 0))
+
 
 #: Open-loop tolerances, on batch-size episodes from native reset states: the reset
 #: observation, the return of the first 10 steps and of the first 50 (both up to a
@@ -213,9 +265,9 @@ ONE_STEP_OUTLIER_TOL = {"halfcheetah": 1e-3, "humanoidstandup": 0.05, "ant": 0.0
 OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
     "halfcheetah": {
         "reset_obs": 1e-6,  # 1.1e-8
-        "return_10": 3e-3,  # 1.0e-3
-        "return_50": 1.5,  # 0.55 (5.5 on -9.0): chaos; native against itself reaches 1.03
-        "mean_return_50": 0.03,  # 1.8e-3; the chaotic scatter's standard error is 0.009
+        "return_10": 3e-3,  # 1.0e-3; native against itself from 1e-6 perturbations: 2.5e-3
+        "return_50": 3.0,  # 0.55 (5.5 on -9.0): chaos; native against itself from 1e-6 perturbations: 2.65
+        "mean_return_50": 0.03,  # 1.8e-3; native against itself: 0.010-0.011
     },
     "hopper": {
         "reset_obs": 1e-6,  # 2.6e-8
@@ -235,12 +287,12 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
         "return_50": 8e-5,  # 3.9e-5
         "mean_return_50": 1e-5,  # 4.1e-6
     },
-    # All episodes but OPEN_LOOP_OUTLIERS (see there).
+    # All episodes but as many as native has against itself (SPREAD_EPS, see there).
     "ant": {
         "reset_obs": 1e-6,  # 2.9e-8
-        "return_10": 1e-3,
-        "return_50": 1.5,  # chaos, as HalfCheetah's
-        "mean_return_50": 0.1,  # 0.064; Gymnasium against itself from states perturbed by 1e-6: 0.028
+        "return_10": 1e-3,  # 10 of 64 episodes over it, counted as outliers (SPREAD_EPS)
+        "return_50": 1.5,  # 8 of 64 over it (outliers); native against itself from 1e-6 perturbations: 19.8
+        "mean_return_50": 0.1,  # 0.064; native against itself from 1e-6 perturbations: 0.009-0.106
     },
     "swimmer": {
         "reset_obs": 1e-6,  # 3.5e-9
@@ -275,13 +327,41 @@ OPEN_LOOP_TOL: dict[str, dict[str, float]] = {
 }
 
 
-#: Ant: episodes whose termination step, and whose returns, may differ (within OPEN_LOOP_OUTLIER_TOL).
-#: Its random actions (gear 150) make the feet hit the floor hard and the torso leave the
-#: healthy z range within 13-50 steps; where a contact switches on, one step differs by up to
-#: 0.045 (ONE_STEP_OUTLIERS), and the bounces amplify it: 19 of 64 episodes end at another step
-#: (Gymnasium against itself from states perturbed by 1e-6: 3 of 64).
-OPEN_LOOP_OUTLIERS = {"ant": 24}
-OPEN_LOOP_OUTLIER_TOL = {"ant": 20.0}  # 12.7 (return_50), 0.135 (return_10)
+#: Ant: its random actions (gear 150) make the feet hit the floor hard and the torso leave the
+#: healthy z range within 13-50 steps, and the bounces amplify any difference. Native against
+#: itself, from states perturbed once by uniform noise on qpos and qvel (scripts/fidelity_spread.py):
+#: by 1e-6, 3-4 of 64 episodes end at another step and an episode's 50-step return differs by up
+#: to 19.8 (1 + |R|); by 1e-4, 25-27 episodes end elsewhere. MJX's own one-step error on the
+#: observation has a median of 2.5e-5 (90th percentile 6.6e-4, worst 0.045): the Ant's outliers,
+#: one step (samples over a tolerance) and open loop (episodes ending at another step or over a
+#: return's tolerance), are at most native's own from states perturbed by that much, by the same
+#: checks, measured in the test: one step MJX 20 against native 30-40; open loop MJX 29, native 29.
+SPREAD_EPS = {"ant": 2.5e-5}
+
+
+def roll_native(env, actions: np.ndarray, eps: float = 0.0):
+    """Episodes of native ``env`` from reset seeds ``OPEN_LOOP_SEED + i`` (their ``qpos`` and
+    ``qvel`` perturbed once by uniform noise of ``eps``) under ``actions[T, n, nu]``, to a
+    termination: ``(start states, reset observations, rewards[T, n], lengths[n])``."""
+    steps, n = actions.shape[:2]
+    rng = np.random.default_rng(OPEN_LOOP_SEED)
+    starts, reset_obs = [], []
+    rewards, length = np.zeros((steps, n)), np.full(n, steps)
+    for i in range(n):
+        obs, _ = env.reset(seed=OPEN_LOOP_SEED + i)
+        if eps:
+            qpos, qvel, _ = physics_state(env)
+            env.unwrapped.set_state(
+                qpos + rng.uniform(-eps, eps, qpos.shape), qvel + rng.uniform(-eps, eps, qvel.shape)
+            )
+        starts.append(physics_state(env))
+        reset_obs.append(obs)
+        for t in range(steps):
+            _, rewards[t, i], terminated, _, _ = env.step(actions[t, i])
+            if terminated:
+                length[i] = t + 1
+                break
+    return starts, reset_obs, rewards, length
 
 
 def native_env(task) -> gymnasium.Env:
@@ -300,39 +380,48 @@ def obs_parts(name: str, obs: np.ndarray) -> dict[str, np.ndarray]:
     return {f"obs/{k}": obs[..., a:b] for k, a, b in zip(HUMANOID_OBS_PARTS, bounds[:-1], bounds[1:], strict=True)}
 
 
-def check_close(label, ours, ref, tol, failures, outliers=0, outlier_tol=None) -> None:
-    """Appends a line to ``failures`` unless ``|ours - ref| <= tol * (1 + |ref|)`` everywhere,
-    or everywhere but in at most ``outliers`` samples (rows), where ``outlier_tol`` holds."""
-    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
-    assert ours.shape == ref.shape, (label, ours.shape, ref.shape)
-    err = np.abs(ours - ref) / (1.0 + np.abs(ref))
-    err = np.where(np.isfinite(ours), err, np.inf)
-    idx = np.unravel_index(np.argmax(err), err.shape)
-    per_sample = err.reshape(len(err), -1).max(1) if err.ndim else err[None]
-    over = np.flatnonzero(per_sample > tol)
-    ok = len(over) <= outliers and (not len(over) or per_sample.max() <= outlier_tol)
-    line = (
-        f"{label}: worst |mjx - native| / (1 + |native|) = {err[idx]:.3g} at {tuple(map(int, idx))}"
-        f" (mjx {ours[idx]:.7g}, native {ref[idx]:.7g}); tol {tol:g}"
-    )
+#: The floor of every tolerance: a quantity held to it (a function of the action alone, such as
+#: ``reward_ctrl``, or one measured exact) gets no outliers.
+FLOOR = 1e-6
+
+
+def check_samples(checks, failures, outliers=0, outlier_tol=None, exact=()) -> None:
+    """``checks``: ``{label: (ours, ref, tol)}``, arrays with a leading sample axis. Appends to
+    ``failures`` unless ``|ours - ref| <= tol * (1 + |ref|)`` everywhere, or everywhere but in
+    at most ``outliers`` samples (counted over all the quantities at once: a sample over on two
+    quantities is one outlier), where ``outlier_tol`` holds; the quantities in ``exact`` get none."""
+    over = None
+    for label, (ours, ref, tol) in checks.items():
+        ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+        err = sample_errors(ours, ref)
+        idx = np.unravel_index(np.argmax(err), err.shape)
+        per_sample = err.reshape(len(err), -1).max(1) if err.ndim else err[None]
+        line = (
+            f"{label}: worst |mjx - native| / (1 + |native|) = {err[idx]:.3g} at {tuple(map(int, idx))}"
+            f" (mjx {ours[idx]:.7g}, native {ref[idx]:.7g}); tol {tol:g}"
+        )
+        exceed = per_sample > tol
+        over = exceed if over is None else over | exceed
+        print(line + (f"; samples over it {np.flatnonzero(exceed).tolist()}" if exceed.any() else ""))
+        if exceed.any() and (not outliers or label in exact or per_sample.max() > outlier_tol):
+            failures.append(line + (f" (outliers within {outlier_tol:g}, none on {sorted(exact)})" if outliers else ""))
     if outliers:
-        line += f"; {len(over)} samples over it {over.tolist()} (at most {outliers}, within {outlier_tol:g})"
-    print(line)
-    if not ok:
-        failures.append(line)
+        print(f"samples over a tolerance: {np.flatnonzero(over).tolist()} (at most {outliers})")
+        if over.sum() > outliers:
+            failures.append(
+                f"{int(over.sum())} samples over a tolerance, {np.flatnonzero(over).tolist()}; at most {outliers}"
+            )
 
 
-@pytest.mark.parametrize("name", TIERED_TASKS)
-def test_one_step_matches_native(name, compiled_task):
-    """From native states spread over episodes, one MJX step (``frame_skip`` physics steps)
-    with the same action gives the native observation, reward, termination, reward terms and
-    other scalar info entries."""
-    task = compiled_task(name)
+def one_step_failures(task) -> list[str]:
+    """One MJX step of ``task`` (a ``CompiledTask``) from native states spread over episodes,
+    against the native step with the same action and the same solver settings and cone: the
+    lines of the comparisons that fail (``ONE_STEP_TOL``, ``ONE_STEP_OUTLIERS``)."""
+    name = task.name
     native_gym = native_env(task)
     fields = task.env.fields_before
     samples = ONE_STEP_SAMPLES_OF.get(name, ONE_STEP_SAMPLES)
     native = collect_transitions(native_gym, samples, STRIDE[name], SEED, fields)
-    native_gym.close()
     n = task.batch_size
     assert samples % n == 0
     chunks = []
@@ -354,18 +443,46 @@ def test_one_step_matches_native(name, compiled_task):
     ours = {**obs_parts(name, out.obs), "reward": out.reward, **{k: out.metrics[k] for k in terms}}
     ref = {**obs_parts(name, native.obs), "reward": native.reward, **{k: native.info[k] for k in terms}}
     assert set(tol) == set(ours) | {"info"}, "a tolerance for every compared quantity"
-    outliers = dict(outliers=ONE_STEP_OUTLIERS.get(name, 0), outlier_tol=ONE_STEP_OUTLIER_TOL.get(name))
+    checks = {k: (ours[k], ref[k], tol[k]) for k in ours}
+    checks.update({f"info {k}": (out.metrics[k], native.info[k], tol["info"]) for k in others})
     failures: list[str] = []
-    for k in ours:
-        check_close(k, ours[k], ref[k], tol[k], failures, **outliers)
-    for k in others:
-        check_close(f"info {k}", out.metrics[k], native.info[k], tol["info"], failures, **outliers)
+    exact = [k for k, (_, _, t) in checks.items() if t <= FLOOR]  # action-only and exact terms: no outliers
+    outliers, outlier_tol = one_step_outliers(name), ONE_STEP_OUTLIER_TOL.get(name)
+    if name in SPREAD_EPS:  # as many as native has against itself, within its own worst
+        outliers, outlier_tol = native_one_step_spread(name, native_gym, native, SPREAD_EPS[name], checks)
+        print(
+            f"native against itself from states perturbed by {SPREAD_EPS[name]:g}: {outliers} over, worst {outlier_tol:.3g}"
+        )
+    check_samples(checks, failures, outliers, outlier_tol, exact)
+    native_gym.close()
     mismatched = np.flatnonzero(np.asarray(out.terminated) != native.terminated)
     print(f"terminated: {int(native.terminated.sum())} native terminations, {mismatched.size} mismatches")
     if mismatched.size:
         failures.append(f"terminated differs at samples {mismatched.tolist()}")
+    return failures
+
+
+@pytest.mark.parametrize("name", TIERED_TASKS)
+def test_one_step_matches_native(name, compiled_task):
+    """From native states spread over episodes, one MJX step (``frame_skip`` physics steps)
+    with the same action gives the native observation, reward, termination, reward terms and
+    other scalar info entries."""
+    task = compiled_task(name)
+    failures = one_step_failures(task)
     assert not failures, "\n".join(failures)
     assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["ant"])
+def test_the_ant_with_pyramidal_cones_fails_the_one_step_check(name, compiled_task):
+    """The negative control of the Ant's one-step test: with the file's pyramidal friction cones
+    on both engines (MJX orients each contact's pyramid otherwise, conftest.MJX_OPTIONS), the
+    same comparison must fail: more samples over the tolerances than native has against itself
+    (measured: 75 against 30)."""
+    failures = one_step_failures(compiled_task(name, cone="pyramidal"))
+    print("\n".join(failures))
+    assert any("samples over a tolerance" in line for line in failures), failures
 
 
 @pytest.mark.parametrize("name", OPEN_LOOP_TASKS)
@@ -378,17 +495,9 @@ def test_open_loop_return_matches_native(name, compiled_task):
     actions = rng.uniform(env.action_low, env.action_high, (OPEN_LOOP_STEPS, n, env.action_size)).astype(np.float32)
 
     native = native_env(task)
-    starts, reset_obs = [], []
-    ref_rewards, ref_length = np.zeros((OPEN_LOOP_STEPS, n)), np.full(n, OPEN_LOOP_STEPS)
-    for i in range(n):
-        obs, _ = native.reset(seed=OPEN_LOOP_SEED + i)
-        starts.append(physics_state(native))
-        reset_obs.append(obs)
-        for t in range(OPEN_LOOP_STEPS):
-            _, ref_rewards[t, i], terminated, _, _ = native.step(actions[t, i])
-            if terminated:
-                ref_length[i] = t + 1
-                break
+    starts, reset_obs, ref_rewards, ref_length = roll_native(native, actions)
+    if name in SPREAD_EPS:  # the reference against itself, from its reset states perturbed once
+        spread = roll_native(native, actions, SPREAD_EPS[name])
     native.close()
 
     state = task.init(*(np.stack(x) for x in zip(*starts, strict=True)))
@@ -404,21 +513,29 @@ def test_open_loop_return_matches_native(name, compiled_task):
 
     tol = OPEN_LOOP_TOL[name]
     failures: list[str] = []
-    check_close("reset obs", obs0, np.stack(reset_obs), tol["reset_obs"], failures)
-    mismatched = np.flatnonzero(length != ref_length)
-    allowed = OPEN_LOOP_OUTLIERS.get(name, 0)
-    print(f"episode lengths: native {np.unique(ref_length).tolist()}, {mismatched.size} mismatches (at most {allowed})")
-    if mismatched.size > allowed:
-        failures.append(
-            f"termination step differs at {mismatched.tolist()}: {length[mismatched]} != {ref_length[mismatched]}"
-        )
+    check_samples({"reset obs": (obs0, np.stack(reset_obs), tol["reset_obs"])}, failures)
     returns, ref_returns = rewards.sum(0), ref_rewards.sum(0)
+    print(f"episode lengths: native {np.unique(ref_length).tolist()}, {np.sum(length != ref_length)} differ")
     print(
         f"50-step returns: native mean {ref_returns.mean():.5g}, |mjx - native| max {np.abs(returns - ref_returns).max():.3g}"
     )
-    outliers = dict(outliers=allowed, outlier_tol=OPEN_LOOP_OUTLIER_TOL.get(name))
-    check_close("return_10", rewards[:10].sum(0), ref_rewards[:10].sum(0), tol["return_10"], failures, **outliers)
-    check_close("return_50", returns, ref_returns, tol["return_50"], failures, **outliers)
-    check_close("mean_return_50", returns.mean(), ref_returns.mean(), tol["mean_return_50"], failures)
+
+    # An episode that ends at another step is an outlier (its returns then differ too), counted
+    # with those over a return's tolerance: at most as many as native has against itself (SPREAD_EPS).
+    def episodes(rewards, length):
+        return {
+            "termination step": (length, ref_length, 0.0),
+            "return_10": (rewards[:10].sum(0), ref_rewards[:10].sum(0), tol["return_10"]),
+            "return_50": (rewards.sum(0), ref_returns, tol["return_50"]),
+        }
+
+    checks = episodes(rewards, length)
+    outliers = 0
+    if name in SPREAD_EPS:  # as many outliers as native has against itself, by the same checks
+        outliers = count_over(episodes(*spread[2:]))
+        print(f"native against itself from states perturbed by {SPREAD_EPS[name]:g}: {outliers} outliers")
+        assert outliers < 3 * n // 4, "the spread leaves the comparison something to catch"
+    check_samples(checks, failures, outliers, np.inf)
+    check_samples({"mean_return_50": (returns.mean()[None], ref_returns.mean()[None], tol["mean_return_50"])}, failures)
     assert not failures, "\n".join(failures)
     assert task.traces == {"start": 1, "step": 1}, f"compiled once, shared with the contract test: {task.traces}"

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import NATIVE_TINY, THROUGHPUT, check_failed_step_bootstraps_from_last_obs, tiered
+from conftest import THROUGHPUT, check_failed_step_bootstraps_from_last_obs, tiered
 
 import envs
 import ppo_jax
@@ -439,7 +439,7 @@ def test_native_training_compiles_once_and_resumes_bit_for_bit(tmp_path):
         np.testing.assert_array_equal(a, b)
     assert isinstance(resumed.state.env_state.inner.inner.inner.physics, NativeState)
 
-    # Scored on its backend and in Gymnasium (on MJX: test_a_native_run_scores_on_mjx).
+    # Scored on its backend and in Gymnasium (on MJX: test_a_native_run_scores_on_mjx_as_on_native).
     for backend in ("native", "gymnasium"):
         check_scores(tmp_path / "split", backend)
 
@@ -450,11 +450,28 @@ def check_scores(run_dir, backend: str) -> None:
     assert (report.lengths <= 50).all() and (report.lengths >= 1).all(), backend
 
 
+#: Scoring one run on both backends with the same seed: the same reset draws and the same
+#: deterministic policy, so the Hopper's episodes part only by MJX's float32 physics against the
+#: C engine's float64 (its 50-step open-loop returns agree to 1.3e-6, tests/test_fidelity.py).
+#: Tolerance on each episode's return, relative to 1 + |return| (measured 2.4e-7, returns near 46);
+#: the control, another seed's episodes on the same backend, must each differ by more than 10
+#: times it (measured 8.7e-4 to 0.017: the barely trained Hopper falls alike from any start).
+SCORE_TOL = 1e-5
+
+
 @pytest.mark.slow
-def test_a_native_run_scores_on_mjx(tmp_path):
+def test_a_native_run_scores_on_mjx_as_on_native(tmp_path):
     cfg = ppo_jax.TrainConfig(**NATIVE_SMALL, output_dir=str(tmp_path), run_name="r")
     ppo_jax.train(cfg.replace(total_timesteps=cfg.steps_per_chunk))
-    check_scores(tmp_path / "r", "mjx")
+    run = ppo_jax.load(tmp_path / "r")
+    mjx, native = (ppo_jax.evaluate(run, episodes=4, backend=b, seed=3) for b in ("mjx", "native"))
+    other = ppo_jax.evaluate(run, episodes=4, backend="native", seed=4)
+    gap = np.abs(mjx.returns - native.returns) / (1 + np.abs(native.returns))
+    control = np.abs(other.returns - native.returns) / (1 + np.abs(native.returns))
+    print(f"returns: native {native.returns}, mjx {mjx.returns}, native seed 4 {other.returns}; gap {gap.max():.2g}")
+    np.testing.assert_array_equal(mjx.lengths, native.lengths)
+    assert gap.max() <= SCORE_TOL, (mjx.returns, native.returns)
+    assert control.min() > 10 * SCORE_TOL, ("the control: another seed scores other episodes", other.returns)
 
 
 @pytest.mark.slow
@@ -473,13 +490,12 @@ def test_native_halfcheetah_learns_to_run():
 
 
 @pytest.mark.parametrize("name", tiered(TASKS))
-def test_every_task_trains_and_scores_on_native(name, tmp_path):
+def test_every_task_trains_and_scores_on_native(name, native_tiny_run):
     """A few iterations of every task on the native backend, then scoring it in Gymnasium."""
-    cfg = ppo_jax.TrainConfig(env=name, output_dir=str(tmp_path), run_name="r", **NATIVE_TINY)
-    result = ppo_jax.train(cfg)
+    result = native_tiny_run(name)
     assert int(result.state.iteration) == 2
     for k, v in result.metrics.items():
         if k.startswith(("train/", "rollout/")):
             assert np.all(np.isfinite(v[1:])), k
-    report = ppo_jax.evaluate(tmp_path / "r", episodes=2, backend="gymnasium")
+    report = ppo_jax.evaluate(result.run_dir, episodes=2, backend="gymnasium")
     assert np.isfinite(report.returns).all() and (report.lengths <= 20).all()

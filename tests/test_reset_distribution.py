@@ -48,8 +48,14 @@ TASKS = list(envs.GYMNASIUM_IDS)
 #: constraint solve); the KS tests 1.5 s per humanoid.
 SAMPLES = 4096
 #: Fewer of our resets where a reset costs seconds (MJX's Pusher: its forward pass, see
-#: tests/test_fidelity.py), against Gymnasium's SAMPLES: the KS test takes unequal samples.
+#: tests/test_fidelity.py; 1024 of them took 250 s), against Gymnasium's SAMPLES: the KS test
+#: takes unequal samples. With 256 against 4096 the KS statistic's critical value at ``ALPHA`` is
+#: 0.176, above the 0.167 of a uniform noise 1.5x too wide (``CONTROL_NOISE_FACTOR``), so one
+#: velocity alone could not catch it; its seven arm velocities, independent draws of one law,
+#: are also compared pooled (``POOLED``): 1792 against 28672 values, critical value 0.066.
 OUR_SAMPLES = {("pusher", "mjx"): 256}
+#: Observation dimensions drawn independently from one law in each reset, compared pooled too.
+POOLED = {"pusher": ("arm velocities, pooled", slice(7, 14))}
 #: Environments per native reset call: the humanoids' native batch keeps one ``MjData`` (with a
 #: 512 KiB arena) per simulation, so a modest batch keeps the memory small.
 NATIVE_CHUNK = 256
@@ -77,11 +83,13 @@ EXTRA = {"reacher": ("goal radius",), "pusher": ("object's distance from the goa
 HUMANOID_OBS_PARTS = {"qpos": 22, "qvel": 23, "cinert": 130, "cvel": 78, "qfrc_actuator": 17, "cfrc_ext": 78}
 
 FAMILY_ALPHA = 1e-3
-COMPARISONS = len(envs.BACKENDS) * sum(OBS_SIZE[n] + len(EXTRA.get(n, ())) for n in TASKS)
+COMPARISONS = len(envs.BACKENDS) * sum(OBS_SIZE[n] + len(EXTRA.get(n, ())) + (n in POOLED) for n in TASKS)
 ALPHA = FAMILY_ALPHA / COMPARISONS
 
-#: Tasks of the negative control, and its factor on Gymnasium's reset noise scale.
-CONTROL_TASKS = ["hopper", "halfcheetah"]
+#: Tasks of the negative control, and its factor on Gymnasium's reset noise scale. The Pusher
+#: has no ``reset_noise_scale`` option: its control scales Gymnasium's arm velocities (uniform
+#: on [-0.005, 0.005] about zero, its only noise besides the object's position) instead.
+CONTROL_TASKS = ["hopper", "halfcheetah", "pusher"]
 CONTROL_NOISE_FACTOR = 1.5
 
 
@@ -115,14 +123,19 @@ def compare(name: str, ours: np.ndarray, ref: np.ndarray) -> dict:
         x[0, constant], y[0, constant], rtol=1e-6, atol=1e-6, err_msg=f"{name}: constants of the reset observation"
     )
     tested = np.flatnonzero(~constant)
-    pvalues = np.array([stats.ks_2samp(x[:, j], y[:, j]).pvalue for j in tested])
+    names = [labels[j] for j in tested]
+    pvalues = [stats.ks_2samp(x[:, j], y[:, j]).pvalue for j in tested]
+    if name in POOLED:
+        label, dims = POOLED[name]
+        names.append(label)
+        pvalues.append(stats.ks_2samp(np.ravel(ours[:, dims]), np.ravel(ref[:, dims])).pvalue)
     worst = int(np.argmin(pvalues))
     return {
-        "tested": len(tested),
+        "tested": len(names),
         "constant": int(constant.sum()),
         "pvalue": float(pvalues[worst]),
-        "worst": labels[tested[worst]],
-        "rejected": [(labels[j], float(p)) for j, p in zip(tested, pvalues, strict=True) if p < ALPHA],
+        "worst": names[worst],
+        "rejected": [(k, float(p)) for k, p in zip(names, pvalues, strict=True) if p < ALPHA],
     }
 
 
@@ -190,11 +203,18 @@ def test_wrong_noise_scale_is_rejected(name, compiled_task, our_resets):
     """Negative control: against Gymnasium with ``CONTROL_NOISE_FACTOR`` times its
     ``reset_noise_scale``, the same comparison rejects, so a task whose reset noise scale
     were that far off would fail :func:`test_reset_matches_gymnasium`."""
-    scale = CONTROL_NOISE_FACTOR * compiled_task(name).env._reset_noise_scale
-    ref = gymnasium_resets(name, reset_noise_scale=scale)
+    env = compiled_task(name).env
+    if name == "pusher":
+        np.testing.assert_array_equal(env.init_qvel, 0.0)  # so that scaling the velocities scales their noise
+        ref = gymnasium_resets(name).copy()
+        ref[:, POOLED[name][1]] *= CONTROL_NOISE_FACTOR
+        wrong = f"arm velocities x{CONTROL_NOISE_FACTOR:g}"
+    else:
+        wrong = f"reset_noise_scale={CONTROL_NOISE_FACTOR * env._reset_noise_scale:g}"
+        ref = gymnasium_resets(name, reset_noise_scale=CONTROL_NOISE_FACTOR * env._reset_noise_scale)
     result = compare(name, our_resets(name, "mjx"), ref)
     print(
-        f"{name} against reset_noise_scale={scale:g}: {len(result['rejected'])} of {result['tested']} rejected; "
+        f"{name} against {wrong}: {len(result['rejected'])} of {result['tested']} rejected; "
         f"smallest p {result['pvalue']:.3g} at {result['worst']} (alpha {ALPHA:.2g})"
     )
     assert result["pvalue"] < ALPHA, result

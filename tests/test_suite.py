@@ -14,7 +14,7 @@ from conftest import NATIVE_TINY, cli, needs_gl
 import envs
 import ppo_jax
 from envs.base import State
-from ppo_jax import TrainConfig, video
+from ppo_jax import video
 from ppo_jax.tools.scoring import make_gymnasium_env
 
 TASKS = ["walker2d", "ant", "swimmer", "pusher", "inverted_pendulum", "inverted_double_pendulum"]
@@ -23,17 +23,9 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """``tiny_run(name)``: a barely trained native run of the task, 20-step episodes (cached)."""
-    runs = {}
-
-    def get(name: str):
-        if name not in runs:
-            out = tmp_path_factory.mktemp(name)
-            runs[name] = ppo_jax.train(TrainConfig(**{**NATIVE_TINY, "env": name, "output_dir": str(out)}))
-        return runs[name]
-
-    return get
+def tiny_run(native_tiny_run):
+    """``tiny_run(name)``: a barely trained native run of the task, 20-step episodes (the session's)."""
+    return native_tiny_run
 
 
 def play_native(task, policy, data, max_steps: int) -> tuple[float, int]:
@@ -82,8 +74,11 @@ def test_each_task_renders_the_robot_moving(name, tiny_run):
     frames = video.render_frames(tiny_run(name), width=96, height=72, max_steps=6)
     assert frames.shape[1:] == (72, 96, 3) and 2 <= len(frames) <= 7  # the reset's frame, then one per step
     assert min(len(np.unique(f.reshape(-1, 3), axis=0)) for f in frames) > 20  # the scene, not a blank image
-    change = np.abs(np.diff(frames.astype(np.int16), axis=0)).mean(axis=(1, 2, 3))
-    assert change.max() > 0, change  # the picture changes as the robot moves
+    # The picture changes as the robot moves: pixels of a moving body, not one. Measured, pixels
+    # changed by more than 8 levels from the first frame to the last: Pusher 13 (its arm barely
+    # moves in 6 steps), the pendulums 34-39, the others 940-3900 of 6912.
+    moved = np.abs(frames[-1].astype(np.int16) - frames[0]).max(-1) > 8
+    assert moved.sum() >= 10, moved.sum()
 
 
 def test_the_command_line_trains_a_task_by_its_gymnasium_id(tmp_path, subprocess_env):

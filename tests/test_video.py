@@ -9,7 +9,7 @@ import warnings
 import imageio.v2 as imageio
 import numpy as np
 import pytest
-from conftest import NATIVE_TINY, TINY_CONFIG, needs_gl
+from conftest import TINY_CONFIG, needs_gl
 
 import ppo_jax
 from ppo_jax import TrainConfig, video
@@ -17,13 +17,11 @@ from ppo_jax.tools import gl
 
 
 @pytest.fixture(scope="module")
-def cheetah_run(tmp_path_factory):
-    """A barely trained halfcheetah run: 20-step episodes in Gymnasium (its time limit). On the
-    native backend, in test_native's shapes, so its chunk comes from the compilation cache
-    (the video plays in Gymnasium whatever the run trained on)."""
-    out = tmp_path_factory.mktemp("runs")
-    cfg = TrainConfig(**{**NATIVE_TINY, "env": "halfcheetah", "output_dir": str(out), "run_name": "hc"})
-    return ppo_jax.train(cfg)
+def cheetah_run(native_tiny_run):
+    """A barely trained halfcheetah run on the native backend (the session's, test_native's
+    shapes): 20-step episodes in Gymnasium (its time limit); the video plays in Gymnasium
+    whatever the run trained on."""
+    return native_tiny_run("halfcheetah")
 
 
 def read_video(path) -> tuple[np.ndarray, dict]:
