@@ -3,8 +3,8 @@ are measured against.
 
 On the fidelity test's own draws (its seeds, strides, sample counts and solver settings),
 every native step is replayed twice from the recorded state: as recorded, and with ``qpos``
-and ``qvel`` perturbed by uniform noise of ``--eps`` (1e-6 by default: about the float32
-rounding of the state MJX starts from, times ten). The one-step table gives each compared
+and ``qvel`` perturbed by uniform noise of ``--eps`` (1e-6 by default), or with ``--eps 0``
+rounded to float32 (what MJX starts from). The one-step table gives each compared
 quantity's worst ``|perturbed - replayed| / (1 + |replayed|)`` and the samples (over all
 quantities at once) where it exceeds the test's tolerance; the open-loop table gives the
 episodes whose termination step changes and the worst 10- and 50-step return errors. A
@@ -13,6 +13,7 @@ any simulator; one far above it lets real errors through.
 
     python scripts/fidelity_spread.py                   # every task
     python scripts/fidelity_spread.py ant halfcheetah --eps 1e-6 --draws 3
+    python scripts/fidelity_spread.py --eps 0 --draws 1  # float32 rounding: one draw is all
 """
 
 from __future__ import annotations
@@ -30,6 +31,14 @@ import test_fidelity as fidelity  # noqa: E402
 
 import envs  # noqa: E402
 from envs.reference import collect_transitions, make_native, replay_step  # noqa: E402
+
+
+def perturb(x: np.ndarray, eps: float, rng: np.random.Generator) -> np.ndarray:
+    """``x`` plus uniform noise of half-width ``eps``; with ``eps`` 0, ``x`` rounded to float32
+    (what MJX starts from)."""
+    if eps == 0:
+        return x.astype(np.float32).astype(np.float64)
+    return x + rng.uniform(-eps, eps, x.shape)
 
 
 def relative(a, b) -> np.ndarray:
@@ -53,8 +62,7 @@ def one_step(name: str, eps: float, draws: int) -> None:
         for i in range(samples):
             state = native.qpos[i], native.qvel[i], native.qacc_warmstart[i]
             base.append(replay_step(env, *state, native.action[i]))
-            q = state[0] + rng.uniform(-eps, eps, state[0].shape)
-            v = state[1] + rng.uniform(-eps, eps, state[1].shape)
+            q, v = perturb(state[0], eps, rng), perturb(state[1], eps, rng)
             moved.append(replay_step(env, q, v, state[2], native.action[i]))
         ours, ref = (fidelity.obs_parts(name, np.stack([r[0] for r in rs])) for rs in (moved, base))
         quantities = {k: (ours[k], ref[k]) for k in ours}
@@ -86,13 +94,12 @@ def open_loop(name: str, eps: float, draws: int) -> None:
     actions = rng.uniform(task.action_low, task.action_high, (steps, n, task.action_size)).astype(np.float32)
     noise = np.random.default_rng(1)
 
-    def episode(i: int, perturb: bool) -> np.ndarray:
+    def episode(i: int, moved: bool) -> np.ndarray:
         env.reset(seed=fidelity.OPEN_LOOP_SEED + i)
         raw = env.unwrapped
         q, v = raw.data.qpos.copy(), raw.data.qvel.copy()
-        if perturb:
-            q, v = q + noise.uniform(-eps, eps, q.shape), v + noise.uniform(-eps, eps, v.shape)
-            raw.set_state(q, v)
+        if moved:
+            raw.set_state(perturb(q, eps, noise), perturb(v, eps, noise))
         rewards = np.zeros(steps)
         for t in range(steps):
             _, rewards[t], terminated, _, _ = raw.step(actions[t, i])
@@ -120,7 +127,12 @@ def open_loop(name: str, eps: float, draws: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("tasks", nargs="*", default=list(envs.GYMNASIUM_IDS))
-    parser.add_argument("--eps", type=float, default=1e-6, help="half-width of the uniform perturbation of qpos, qvel")
+    parser.add_argument(
+        "--eps",
+        type=float,
+        default=1e-6,
+        help="half-width of the uniform perturbation of qpos, qvel; 0: float32 rounding",
+    )
     parser.add_argument("--draws", type=int, default=3, help="perturbations of every state")
     args = parser.parse_args()
     for name in args.tasks:

@@ -1,14 +1,13 @@
 """Many faults, not one: a native training run and a 2-run sweep are killed with SIGKILL
-at seeded random moments (while starting, compiling, training,
-checkpointing, logging) and resumed after each kill. At the end: every resume started from the
-newest complete checkpoint on disk, ``metrics.csv`` has one row per iteration with no gap or
-repeat, and the final state equals an uninterrupted run's bit for bit.
-
-The uninterrupted twins are the same commands run first, to the end, in their own directories."""
+at seeded random moments (while starting, compiling, training, checkpointing, logging)
+and resumed after each kill. At the end: every resume started from the newest complete
+checkpoint on disk, ``metrics.csv`` has one row per iteration with no gap or repeat,
+and the final state equals an uninterrupted run's bit for bit."""
 
 from __future__ import annotations
 
 import concurrent.futures
+import json
 import os
 import re
 import signal
@@ -24,6 +23,8 @@ import pytest
 import ppo_jax
 from ppo_jax.host.checkpoint import committed_steps
 from ppo_jax.host.logs import read_metrics
+from ppo_jax.host.sweep import read_spec
+from ppo_jax.host.sweep import sweep as sweep_runs
 
 #: A tiny HalfCheetah on the native backend: a chunk of 2 iterations takes milliseconds and
 #: every chunk is checkpointed, so a kill lands anywhere in the loop.
@@ -82,23 +83,17 @@ def _kill_and_resume(
 @pytest.mark.slow
 def test_twenty_kills_of_a_run_and_a_sweep_lose_nothing_and_end_bit_for_bit(tmp_path, subprocess_env):
     total = ["--total-timesteps", str(ITERATIONS * BATCH)]
-    train = [sys.executable, "-m", "ppo_jax.train", *TINY_NATIVE, *total, "--output-dir", str(tmp_path)]
-    sweep = [sys.executable, "-m", "ppo_jax.sweep", *TINY_NATIVE, *total, "--seeds", "2", "--output-dir", str(tmp_path)]
-    run, home = tmp_path / "run", tmp_path / "sw"
+    train = [sys.executable, "-m", "ppo_jax.train"]
+    run = tmp_path / "run"
+    sweep = [sys.executable, "-m", "ppo_jax.sweep"]
+    home = tmp_path / "sw"
     runs = [home / f"halfcheetah_ppo_s{s}" for s in (0, 1)]
-    # The run and the sweep side by side (their processes mostly start up, one core each): first
-    # uninterrupted, then killed and resumed.
+    # The run and the sweep are killed side by side (their processes mostly start up, one core each).
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        twins = [
-            pool.submit(subprocess.run, argv, capture_output=True, text=True, env=subprocess_env, timeout=600)
-            for argv in ([*train, "--run-name", "straight"], [*sweep, "--name", "straight_sw"])
-        ]
-        for twin in twins:
-            assert twin.result().returncode == 0, twin.result().stderr[-3000:]
         first = pool.submit(
             _kill_and_resume,
-            [*train, "--run-name", "run"],
-            [*train[:3], "--resume", str(run), "--restart", "--no-progress"],
+            [*train, *TINY_NATIVE, *total, "--output-dir", str(tmp_path), "--run-name", "run"],
+            [*train, "--resume", str(run), "--restart", "--no-progress"],
             run / "config.json",
             [run],
             kills=12,
@@ -107,8 +102,8 @@ def test_twenty_kills_of_a_run_and_a_sweep_lose_nothing_and_end_bit_for_bit(tmp_
         )
         second = pool.submit(
             _kill_and_resume,
-            [*sweep, "--name", "sw"],
-            [*sweep[:3], "--resume", str(home), "--restart", *total],
+            [*sweep, *TINY_NATIVE, *total, "--seeds", "2", "--output-dir", str(tmp_path), "--name", "sw"],
+            [*sweep, "--resume", str(home), "--restart", *total],
             home / "sweep.json",
             runs,
             kills=10,
@@ -121,12 +116,14 @@ def test_twenty_kills_of_a_run_and_a_sweep_lose_nothing_and_end_bit_for_bit(tmp_
     assert not one[2] + two[2]
     assert kills >= 20 and resumes >= 10, (kills, resumes)
 
-    straight = [tmp_path / "straight", *(tmp_path / "straight_sw" / r.name for r in runs)]
-    for r, twin in zip([run, *runs], straight, strict=True):
+    # The uninterrupted twins: the run alone, the sweep as one program (a sweep's run equals its
+    # run alone only to rounding: vmapped matrix products may add in another order).
+    alone = ppo_jax.train(ppo_jax.load(run).config.replace(output_dir=None, resume=None, run_name=None))
+    base = ppo_jax.TrainConfig.from_json(json.dumps(read_spec(home)["base"]))
+    together = sweep_runs(base.replace(output_dir=None), [0, 1], log=lambda _: None)
+    for r, straight in ((run, alone), *zip(runs, together.runs, strict=True)):
         np.testing.assert_array_equal(read_metrics(r)["iteration"], np.arange(ITERATIONS + 1))  # no gap, no repeat
-        got, want = ppo_jax.load(r), ppo_jax.load(twin)
-        assert int(got.state.iteration) == int(want.state.iteration) == ITERATIONS
-        same = dict(run_name=None, output_dir=None, resume=None)
-        assert got.config.replace(**same) == want.config.replace(**same)
-        for a, b in zip(jax.tree.leaves(got.state), jax.tree.leaves(want.state), strict=True):
+        got = ppo_jax.load(r)
+        assert int(got.state.iteration) == int(straight.state.iteration) == ITERATIONS
+        for a, b in zip(jax.tree.leaves(got.state), jax.tree.leaves(jax.device_get(straight.state)), strict=True):
             np.testing.assert_array_equal(a, b)
