@@ -6,6 +6,7 @@ momentum, no centring).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -76,3 +77,13 @@ def make_learner(ctx: Context) -> Learner:
 
     # The threshold and alpha only enter `update`; the state (zero mean squares) does not depend on them.
     return Learner(init=lambda params: optimizer(1.0, 0.99, eps).init(params), update=update)
+
+
+#: What to try when an A2C run's losses or parameters become non-finite.
+DIVERGENCE_ADVICE = "a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1"
+
+
+def program_config(base: Any, configs: Sequence[Any]) -> Any:
+    """The config the one compiled program of ``configs`` is built from: ``base`` (no traced
+    setting of A2C shapes the program)."""
+    return base

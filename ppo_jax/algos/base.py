@@ -194,4 +194,12 @@ class Algorithm(Protocol):
     SETTINGS: dict[str, Any]  # its defaults of the config fields whose default is its own
     Hyperparams: type[Hyperparams]  # its traced numbers
 
+    DIVERGENCE_ADVICE: str  # what to try when a run's losses or parameters become non-finite
+
     def make_learner(self, ctx: Context) -> Learner: ...
+
+    def program_config(self, base: Any, configs: Any) -> Any:
+        """The config the one compiled program of ``configs`` (runs sharing ``base``'s sizes)
+        is built from: ``base``, or ``base`` with the settings that shape the program as the
+        runs need them."""
+        ...

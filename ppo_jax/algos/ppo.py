@@ -6,6 +6,7 @@ remaining epochs once an epoch's mean approximate KL exceeds ``target_kl``.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -135,3 +136,15 @@ def make_learner(ctx: Context) -> Learner:
 
     # The clipping threshold only enters `update`; the state's structure does not depend on it.
     return Learner(init=lambda params: optimizer(jnp.float32(1.0), ctx.cfg.adam_eps).init(params), update=update)
+
+
+#: What to try when a PPO run's losses or parameters become non-finite.
+DIVERGENCE_ADVICE = "a lower --learning-rate, a lower --max-grad-norm, or --reward-scale below 1"
+
+
+def program_config(base: Any, configs: Sequence[Any]) -> Any:
+    """The config the one compiled program of ``configs`` (runs sharing ``base``'s sizes) is built
+    from. Whether the epochs can stop early shapes the program (:func:`minibatch_step`); the bound
+    itself is traced, so one program serves every run once any run has one (a run without gets +inf)."""
+    bound = next((c.target_kl for c in configs if c.target_kl is not None), None)
+    return base if base.target_kl is not None or bound is None else base.replace(target_kl=bound)

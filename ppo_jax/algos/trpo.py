@@ -42,7 +42,7 @@ what the zero step here ends in too.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import jax
@@ -254,3 +254,13 @@ def make_learner(ctx: Context) -> Learner:
 
     # Adam's state covers only the value function: the policy moves by the natural-gradient step.
     return Learner(init=lambda params: optax.scale_by_adam(eps=ctx.cfg.adam_eps).init(params["value"]), update=update)
+
+
+#: What to try when a TRPO run's losses or parameters become non-finite.
+DIVERGENCE_ADVICE = "a lower --target-kl, a lower --learning-rate (the value function's), or --reward-scale below 1"
+
+
+def program_config(base: Any, configs: Sequence[Any]) -> Any:
+    """The config the one compiled program of ``configs`` is built from: ``base`` (no traced
+    setting of TRPO shapes the program)."""
+    return base
