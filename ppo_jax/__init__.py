@@ -99,7 +99,7 @@ from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys  # no
 from ppo_jax.host.checkpoint import CheckpointError  # noqa: E402
 from ppo_jax.host.loop import TrainingDiverged  # noqa: E402
 from ppo_jax.host.result import TrainResult, load  # noqa: E402
-from ppo_jax.host.run import run as train  # noqa: E402
+from ppo_jax.host.run import train_run as train  # noqa: E402
 from ppo_jax.presets import PRESETS, preset  # noqa: E402
 
 __version__ = "0.3.0"

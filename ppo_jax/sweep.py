@@ -49,8 +49,7 @@ import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts
 from ppo_jax.cli import flag_value, make_callable
 from ppo_jax.config import TRACED_FIELDS, TrainConfig
 from ppo_jax.host.files import write_atomic
-from ppo_jax.host.sweep import SweepResult, plan, read_spec
-from ppo_jax.host.sweep import sweep as train_sweep
+from ppo_jax.host.sweep import SweepResult, plan, read_spec, train_sweep
 from ppo_jax.tools import plot
 
 # --------------------------------------------------------------------------- summary
@@ -67,7 +66,7 @@ def sweep(
     progress_fn: Callable[[int, int], None] | None = None,
     log: Callable[[str], None] = print,
 ) -> SweepResult:
-    """:func:`ppo_jax.host.sweep.sweep` (the K runs as one program), then the sweep
+    """:func:`ppo_jax.host.sweep.train_sweep` (the K runs as one program), then the sweep
     directory's ``summary.md``, ``summary.csv``, ``summary.json`` and ``curves.png``."""
     result = train_sweep(
         cfg, seeds, values, name=name, resume=resume, restart=restart, progress_fn=progress_fn, log=log

@@ -120,7 +120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ppo_jax.host import distributed
     from ppo_jax.host.checkpoint import CheckpointError
     from ppo_jax.host.loop import TrainingDiverged
-    from ppo_jax.host.run import run
+    from ppo_jax.host.run import train_run
 
     try:
         cfg = parse(argv)
@@ -129,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     enable_compilation_cache()
     try:
-        result = run(cfg)
+        result = train_run(cfg)
     except (ValueError, FileNotFoundError, FileExistsError, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -150,9 +150,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(config, progress_fn=None, *, log=print):
-    from ppo_jax.host.run import run
+    from ppo_jax.host.run import train_run
 
-    return run(config, progress_fn, log=log)
+    return train_run(config, progress_fn, log=log)
 
 
 if __name__ == "__main__":

@@ -148,7 +148,7 @@ def measure_native_raw(trainer: Trainer, task: envs.Env, key: jax.Array, calls: 
 def measure_rollout(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int) -> Row:
     """The trainer's data collection alone: ``make_rollout`` with our policy choosing actions."""
     cfg = trainer.config
-    rollout = make_rollout(local_env(trainer, task), trainer.networks, cfg.unroll_length, cfg.normalize_observations)
+    rollout = make_rollout(local_env(trainer, task), trainer.networks, cfg.unroll_length)
 
     def scan(env_state: Any, key: jax.Array, policy: Any, stats: Any) -> tuple[Any, jax.Array, jax.Array]:
         key, sub = jax.random.split(key)
@@ -158,7 +158,7 @@ def measure_rollout(trainer: Trainer, task: envs.Env, key: jax.Array, calls: int
         return env_state, key, checksum
 
     state = fresh_state(trainer, key)
-    args = (key, state.params["policy"], state.obs_stats)
+    args = (key, state.policy_params, state.obs_stats)
     compiled, compile_s = compile_timed(trainer, scan, state.env_state, *args)
     _, wall = time_scan(compiled, state.env_state, args, calls)
     return {

@@ -25,8 +25,9 @@ import ppo_jax  # noqa: F401  (one XLA:CPU host device per core, as for the CLI)
 import jax
 import jax.numpy as jnp
 
+from ppo_jax.core import program as programs
+from ppo_jax.core.program import stack
 from ppo_jax.core.trainer import make_train
-from ppo_jax.host.sweep import StackedRuns, stack
 
 
 def timed_chunks(chunk, state, calls: int) -> tuple[object, float]:
@@ -70,7 +71,7 @@ def main() -> None:
     )
     rows = []
     for k in args.widths:
-        program = StackedRuns.build(cfg, k)
+        program = programs.build(cfg, k)
         init = jax.jit(program.trainer.init)
         stacked = stack([init(key) for key in jax.random.split(jax.random.PRNGKey(0), k)])
         stacked = program.place(stacked)

@@ -251,7 +251,7 @@ def test_the_command_line_refuses_a_process_id_out_of_range(subprocess_env):
 
 
 def test_a_sweep_refuses_launch_settings():
-    from ppo_jax.host.sweep import sweep
+    from ppo_jax.host.sweep import train_sweep as sweep
 
     cfg = TrainConfig(env="pointmass", num_envs=8, unroll_length=8, num_minibatches=2, output_dir=None)
     with pytest.raises(ValueError, match="a sweep runs in one process"):

@@ -24,7 +24,7 @@ import ppo_jax
 from ppo_jax.host.checkpoint import committed_steps
 from ppo_jax.host.logs import read_metrics
 from ppo_jax.host.sweep import read_spec
-from ppo_jax.host.sweep import sweep as sweep_runs
+from ppo_jax.host.sweep import train_sweep as sweep_runs
 
 #: A tiny HalfCheetah on the native backend: a chunk of 2 iterations takes milliseconds and
 #: every chunk is checkpointed, so a kill lands anywhere in the loop.

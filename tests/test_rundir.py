@@ -21,7 +21,7 @@ from conftest import small
 import ppo_jax
 from ppo_jax.host import files, rundir
 from ppo_jax.host.logs import MetricsError, read_metrics, read_rows
-from ppo_jax.host.sweep import sweep
+from ppo_jax.host.sweep import train_sweep
 from ppo_jax.train import main as train_main
 
 
@@ -156,16 +156,16 @@ def test_a_resume_that_fails_while_dropping_rows_leaves_metrics_csv_whole(tmp_pa
 
 def test_a_sweep_resumed_without_checkpoints_is_refused_and_restart_starts_it_again(tmp_path):
     base = small(output_dir=str(tmp_path), total_timesteps=1)
-    first = sweep(base, 2, name="sw", log=lambda _: None)
+    first = train_sweep(base, 2, name="sw", log=lambda _: None)
     home = first.sweep_dir
     for r in first.runs:
         for p in sorted((r.run_dir / "checkpoints").rglob("*"), reverse=True):
             p.unlink() if p.is_file() else p.rmdir()
     before = snapshot(home)
     with pytest.raises(FileNotFoundError, match=r"no checkpoint to continue from.*2 of the sweep's 2 runs"):
-        sweep(base, resume=home, log=lambda _: None)
+        train_sweep(base, resume=home, log=lambda _: None)
     assert snapshot(home) == before
-    again = sweep(base, resume=home, restart=True, log=lambda _: None)
+    again = train_sweep(base, resume=home, restart=True, log=lambda _: None)
     assert [int(r.state.iteration) for r in again.runs] == [3, 3]
     for r in first.runs:
         (aside,) = [p for p in r.run_dir.iterdir() if p.name.startswith(rundir.PREVIOUS)]
@@ -229,6 +229,6 @@ def test_a_user_task_run_is_named_by_its_class_and_lands_under_the_output_dir(tm
 def test_a_new_sweep_refuses_a_directory_that_holds_runs(tmp_path):
     ppo_jax.train(small(output_dir=str(tmp_path / "sw"), run_name="r", total_timesteps=1))
     with pytest.raises(FileExistsError, match=r"already holds runs \(r\)"):
-        sweep(small(output_dir=str(tmp_path), total_timesteps=1), 2, name="sw", log=lambda _: None)
+        train_sweep(small(output_dir=str(tmp_path), total_timesteps=1), 2, name="sw", log=lambda _: None)
     with pytest.raises(ValueError, match="not one directory name"):
-        sweep(small(output_dir=str(tmp_path), total_timesteps=1), 2, name="../up", log=lambda _: None)
+        train_sweep(small(output_dir=str(tmp_path), total_timesteps=1), 2, name="../up", log=lambda _: None)

@@ -17,9 +17,11 @@ from conftest import TINY_ARGS, leaves_equal, small
 
 import ppo_jax
 from envs.wrappers import largest_divisor
+from ppo_jax.core import program as programs
+from ppo_jax.core.program import over_runs
 from ppo_jax.host.checkpoint import Checkpointer
 from ppo_jax.host.loop import DIVERGED
-from ppo_jax.host.sweep import StackedRuns, over_runs, plan
+from ppo_jax.host.sweep import plan
 from ppo_jax.sweep import sweep
 
 
@@ -185,7 +187,7 @@ def test_a_wide_mjx_sweep_keeps_each_vmap_under_the_tasks_limit():
         env="halfcheetah", backend="mjx", num_envs=512, unroll_length=2, num_minibatches=2, output_dir=None
     )
     limit = envs.make("halfcheetah").max_vmap
-    program = StackedRuns.build(cfg, 8)
+    program = programs.build(cfg, 8)
     env = program.trainer.env
     while not hasattr(env, "group_size"):
         env = env.env

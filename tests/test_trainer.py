@@ -204,7 +204,7 @@ def test_behaviour_log_probs_equal_the_recomputed_ones_before_the_first_update()
     trainer = make_train(cfg)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     stats = update_stats(state.obs_stats, jax.random.normal(jax.random.PRNGKey(1), (64, 4)) * 3.0 + 1.0)
-    rollout = make_rollout(trainer.env, trainer.networks, cfg.unroll_length, cfg.normalize_observations)
+    rollout = make_rollout(trainer.env, trainer.networks, cfg.unroll_length)
     _, tr, _ = jax.jit(rollout)(state.params["policy"], stats, state.env_state, jax.random.PRNGKey(2))
     ctx = Context(cfg, trainer.networks, None, 1)
 

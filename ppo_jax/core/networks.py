@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ppo_jax.core.normalize import RunningStats, normalize
+
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu, "elu": nn.elu}
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -126,11 +128,29 @@ class ActionBox:
 
 @struct.dataclass
 class Networks:
-    """The two flax modules plus the action box; no parameters."""
+    """The two flax modules, the action box and whether they read normalised observations;
+    no parameters. The one place the networks are applied to observations."""
 
     policy: GaussianPolicy = struct.field(pytree_node=False)
     value: ValueNet = struct.field(pytree_node=False)
     box: ActionBox
+    normalize_observations: bool = struct.field(pytree_node=False, default=True)
+
+    def inputs(self, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
+        """``obs`` as the networks see it (normalised by ``obs_stats``, or raw)."""
+        return normalize(obs_stats, obs) if self.normalize_observations else obs
+
+    def gaussian(self, policy_params: Any, obs_stats: RunningStats, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(mean, log_std)`` of the policy's Gaussian over raw actions."""
+        return self.policy.apply(policy_params, self.inputs(obs_stats, obs))
+
+    def act(self, policy_params: Any, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
+        """The deterministic action: the Gaussian's mean mapped into the action box."""
+        return self.box.to_env(self.gaussian(policy_params, obs_stats, obs)[0])
+
+    def value_of(self, value_params: Any, obs_stats: RunningStats, obs: jax.Array) -> jax.Array:
+        """The value network's estimate ``V(obs)``."""
+        return self.value.apply(value_params, self.inputs(obs_stats, obs))
 
 
 def make_networks(cfg: Any, action_size: int, action_low: np.ndarray, action_high: np.ndarray) -> Networks:
@@ -143,4 +163,5 @@ def make_networks(cfg: Any, action_size: int, action_low: np.ndarray, action_hig
         state_dependent_std=cfg.state_dependent_std,
     )
     value = ValueNet(hidden=tuple(cfg.value_hidden), activation=cfg.activation)
-    return Networks(policy, value, ActionBox.create(action_low, action_high, cfg.squash))
+    box = ActionBox.create(action_low, action_high, cfg.squash)
+    return Networks(policy, value, box, bool(cfg.normalize_observations))

@@ -101,6 +101,30 @@ def normalize(stats: RunningStats, obs: jax.Array, clip: float = 10.0) -> jax.Ar
     return jnp.clip(z, -clip, clip)
 
 
-def network_input(normalize_observations: bool, stats: RunningStats, obs: jax.Array) -> jax.Array:
-    """The observation as the networks see it: normalised by ``stats``, or raw."""
-    return normalize(stats, obs) if normalize_observations else obs
+def scale_rewards(
+    reward: jax.Array,
+    done: jax.Array,
+    stats: RunningStats,
+    discounted_return: jax.Array,
+    gamma: jax.Array,
+    clip: jax.Array | float = jnp.inf,
+    axis: str | None = None,
+) -> tuple[jax.Array, RunningStats, jax.Array]:
+    """Rewards ``[T, B]`` divided by the running standard deviation of the discounted
+    return and clipped to ``[-clip, clip]`` (SB3's ``VecNormalize(norm_reward=True)``,
+    ``clip_reward=10``; Gymnasium's ``NormalizeReward`` does not clip), so value targets
+    are of order one whatever the task's reward scale.
+
+    Each env's return ``G <- gamma G + r`` restarts after its episode ends (``done``);
+    every ``G`` of the rollout joins ``stats`` before the rollout is scaled.
+    Returns ``(scaled rewards, stats, each env's G after the rollout)``.
+    """
+
+    def step(g: jax.Array, x: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        r, d = x
+        g = g * gamma + r
+        return jnp.where(d, 0.0, g), g
+
+    discounted_return, seen = jax.lax.scan(step, discounted_return, (reward, done))
+    stats = update(stats, seen[..., None], axis)
+    return jnp.clip(reward / jnp.sqrt(stats.var[0] + 1e-8), -clip, clip), stats, discounted_return

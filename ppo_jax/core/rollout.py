@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ppo_jax.core.networks import Networks
-from ppo_jax.core.normalize import RunningStats, network_input
+from ppo_jax.core.normalize import RunningStats
 
 
 @struct.dataclass
@@ -36,23 +36,17 @@ class EpisodeSums:
     metric_sums: dict[str, jax.Array]  # per-step env metrics summed over all steps
 
 
-def make_policy_step(networks: Networks, normalize_observations: bool) -> Callable[..., Any]:
-    """``(policy_params, stats, obs, key) -> (raw_action, log_prob, env_action)``: one stochastic act."""
-
-    def act(policy_params: Any, stats: RunningStats, obs: jax.Array, key: jax.Array):
-        mean, log_std = networks.policy.apply(policy_params, network_input(normalize_observations, stats, obs))
-        u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
-        return u, networks.box.log_prob(mean, log_std, u), networks.box.to_env(u)
-
-    return act
-
-
-def make_rollout(env: Any, networks: Networks, unroll_length: int, normalize_observations: bool) -> Callable[..., Any]:
+def make_rollout(env: Any, networks: Networks, unroll_length: int) -> Callable[..., Any]:
     """Builds ``rollout(policy_params, stats, env_state, key) -> (env_state, Transition, EpisodeSums)``.
 
     ``env`` is the batched training env of :func:`envs.wrap_for_training`.
     """
-    act = make_policy_step(networks, normalize_observations)
+
+    def act(policy_params: Any, stats: RunningStats, obs: jax.Array, key: jax.Array):
+        """One stochastic act: ``(raw_action, log_prob, env_action)``."""
+        mean, log_std = networks.gaussian(policy_params, stats, obs)
+        u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+        return u, networks.box.log_prob(mean, log_std, u), networks.box.to_env(u)
 
     def step(carry: tuple[Any, jax.Array], _: None, policy_params: Any, stats: RunningStats):
         env_state, key = carry

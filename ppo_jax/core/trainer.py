@@ -1,19 +1,11 @@
-"""The algorithm-agnostic trainer: train state, device mesh and the compiled chunk.
+"""The algorithm-agnostic trainer: train state, device mesh and one run's compiled chunk.
 
-One iteration is rollout -> values -> GAE -> the algorithm's update
-(:mod:`ppo_jax.algos`) -> observation statistics -> metrics. :func:`make_train`
-returns pure functions; ``Trainer.chunk`` scans ``iterations_per_chunk`` of
-them and is the one function the host ``jax.jit``-s.
-
-Several devices (``num_devices``, e.g. the host devices ppo_jax exposes on a
-multi-core CPU): the chunk is a ``shard_map`` over a one-axis mesh. Each device
-steps its slice of the env batch and updates on its slice of every (mini)batch;
-the algorithm averages gradients and statistics across devices
-(:meth:`~ppo_jax.algos.base.Context.mean`), so the parameters stay identical
-everywhere and an update is that of the whole batch. The train state keeps its
-global shapes, so checkpoints do not depend on the device count. Several
-processes (:mod:`ppo_jax.host.distributed`) are the same program: the mesh then
-holds every process's devices, and the collectives cross processes.
+One iteration is rollout -> values -> GAE -> the algorithm's update (:mod:`ppo_jax.algos`)
+-> observation statistics -> metrics; ``Trainer.chunk`` scans ``iterations_per_chunk`` of
+them. On several devices the chunk is a ``shard_map`` over a one-axis mesh: each device
+steps its slice of the env batch, the algorithm averages gradients and statistics across
+devices, and the train state keeps its global shapes. :mod:`ppo_jax.core.program` builds
+the program of one run or of K runs from it; docs/ARCHITECTURE.md has why.
 """
 
 from __future__ import annotations
@@ -32,11 +24,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs
 from ppo_jax import algos
-from ppo_jax.algos.base import Context, Hyperparams, Metrics, Params, Samples, current_learning_rate
+from ppo_jax.algos.base import Context, Hyperparams, Learner, Metrics, Params, Samples, current_learning_rate
 from ppo_jax.config import TrainConfig, check_device_split
 from ppo_jax.core.gae import compute_gae
 from ppo_jax.core.networks import Networks, make_networks
-from ppo_jax.core.normalize import RunningStats
+from ppo_jax.core.normalize import RunningStats, scale_rewards
 from ppo_jax.core.normalize import update as update_stats
 from ppo_jax.core.rollout import make_rollout
 
@@ -54,6 +46,11 @@ class TrainState:
     key: jax.Array  # uint32[2]
     iteration: jax.Array  # int32[]: iterations done; env steps = iteration * batch_size
     hparams: Hyperparams  # the algorithm's traced numbers
+
+    @property
+    def policy_params(self) -> Any:
+        """The policy network's parameters (what acting needs, with :attr:`obs_stats`)."""
+        return self.params["policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,19 +87,18 @@ class Trainer:
         return self.trace_chunk(state).lower().compile()
 
     def trace_chunk(self, state: TrainState) -> jax.stages.Traced:
-        """The jitted ``chunk`` traced for states laid out like ``state`` (donated): the
-        first of :meth:`compile_chunk`'s stages (``.lower().compile()`` finishes it).
+        """:meth:`jit_chunk` traced for ``state``: the first of :meth:`compile_chunk`'s stages."""
+        return self.jit_chunk().trace(state)
 
-        The output state keeps :meth:`shardings`: XLA would otherwise give the
-        zero-size leaves of MJX data (e.g. ``mocap_pos`` ``[B, 0, 3]``) back
-        replicated, and the next call would be refused.
-        """
+    def jit_chunk(self) -> Any:
+        """``chunk`` under ``jax.jit``, its input state donated. On several devices its output
+        state keeps :meth:`shardings` (XLA would give the zero-size leaves of MJX data, e.g.
+        ``mocap_pos`` ``[B, 0, 3]``, back replicated, and the next call would refuse them)."""
         if len(self.devices) == 1:
-            return jax.jit(self.chunk, donate_argnums=0).trace(state)
-        shardings = self.shardings(state)
+            return jax.jit(self.chunk, donate_argnums=0)
+        shardings = self.shardings(self.state_shape)
         replicated = NamedSharding(self.mesh, PartitionSpec())
-        fn = jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
-        return fn.trace(state)
+        return jax.jit(self.chunk, donate_argnums=0, in_shardings=(shardings,), out_shardings=(shardings, replicated))
 
     def place(self, state: TrainState) -> TrainState:
         """``state`` on :attr:`devices`, laid out as :meth:`shardings` says (call it on a
@@ -143,14 +139,16 @@ def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
     return jax.tree.map(lambda spec: NamedSharding(mesh, spec), state_specs(state))
 
 
-def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
-    """The devices the run splits its env batch over: ``cfg.num_devices`` local devices of
-    each process (``None``: as many as give each device of the run a whole share of the envs
-    and of each minibatch), process by process; refuses more than are visible. The native
-    backend runs on one CPU device per process (refused elsewhere).
+def resolve_devices(cfg: TrainConfig, runs: int = 1) -> tuple[Any, ...]:
+    """The devices of the program of ``runs`` runs of ``cfg``: the one place the device rules live.
 
-    With several processes (:mod:`ppo_jax.host.distributed`) every process returns the same
-    tuple, its own devices among the others'.
+    - The native backend: one CPU device per process (its ``mujoco.batch`` threads use the
+      cores); refused on another platform.
+    - One run: it splits its env batch over ``cfg.num_devices`` local devices of each process
+      (``None``: as many as give each device a whole share of the envs and of each minibatch);
+      more than are visible is refused. With several processes every process returns the same
+      tuple, its own devices among the others'.
+    - K > 1 runs (one process): as many local devices as divide K, at most ``cfg.num_devices``.
     """
     available = jax.local_devices()
     processes = jax.process_count()
@@ -160,10 +158,11 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
                 f"backend='native' runs MuJoCo's C engine on the host CPU, but JAX runs on "
                 f"{available[0].platform}; use backend='mjx' there"
             )
-        # One device; the mujoco.batch threads use the cores. A host callback inside a
-        # shard_map over host devices deadlocks with one PJRT thread per device, and with
-        # three it ran no faster than one device (docs/BENCHMARKS.md, native backend).
         n = 1
+    elif runs > 1:
+        n = min(len(available), cfg.num_devices or len(available))
+        while runs % n:
+            n -= 1
     else:
         n = len(available) if cfg.num_devices is None else cfg.num_devices
         if n > len(available):
@@ -182,35 +181,6 @@ def resolve_devices(cfg: TrainConfig) -> tuple[Any, ...]:
     return tuple(d for devices in each for d in devices)
 
 
-def scale_rewards(
-    reward: jax.Array,
-    done: jax.Array,
-    stats: RunningStats,
-    discounted_return: jax.Array,
-    gamma: jax.Array,
-    clip: jax.Array | float = jnp.inf,
-    axis: str | None = None,
-) -> tuple[jax.Array, RunningStats, jax.Array]:
-    """Rewards ``[T, B]`` divided by the running standard deviation of the discounted
-    return and clipped to ``[-clip, clip]`` (SB3's ``VecNormalize(norm_reward=True)``,
-    ``clip_reward=10``; Gymnasium's ``NormalizeReward`` does not clip), so value targets
-    are of order one whatever the task's reward scale.
-
-    Each env's return ``G <- gamma G + r`` restarts after its episode ends (``done``);
-    every ``G`` of the rollout joins ``stats`` before the rollout is scaled.
-    Returns ``(scaled rewards, stats, each env's G after the rollout)``.
-    """
-
-    def step(g: jax.Array, x: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
-        r, d = x
-        g = g * gamma + r
-        return jnp.where(d, 0.0, g), g
-
-    discounted_return, seen = jax.lax.scan(step, discounted_return, (reward, done))
-    stats = update_stats(stats, seen[..., None], axis)
-    return jnp.clip(reward / jnp.sqrt(stats.var[0] + 1e-8), -clip, clip), stats, discounted_return
-
-
 def resolve_backend(cfg: TrainConfig, log: Callable[[str], None] = lambda _: None) -> TrainConfig:
     """``cfg`` with ``backend="auto"`` resolved (:func:`envs.resolve_backend`) for a MuJoCo
     task, the choice ``log``-ged with its reason; other configs as they are (a pure-JAX task
@@ -218,31 +188,35 @@ def resolve_backend(cfg: TrainConfig, log: Callable[[str], None] = lambda _: Non
     if cfg.backend != "auto" or not envs.is_mujoco(cfg.env):  # a pure-JAX task runs the same on both
         return cfg
     backend, why = envs.resolve_backend(cfg.backend)
-    if backend == "native" and cfg.num_devices not in (None, 1):
-        raise ValueError(
-            f"--backend auto chose native ({why}), which steps every env from one device; "
-            f"drop --num-devices {cfg.num_devices}, or pass --backend mjx to split the envs over devices"
-        )
+    try:
+        resolved = cfg.replace(backend=backend)  # validated: what the chosen backend refuses
+    except ValueError as err:
+        other = "mjx" if backend == "native" else "native"
+        raise ValueError(f"--backend auto chose {backend} ({why}): {err}; or pass --backend {other}") from None
     log(f"physics: {backend} ({why}; --backend mjx or native chooses)")
-    return cfg.replace(backend=backend)
+    return resolved
 
 
-def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | None = None) -> Trainer:
+def make_train(
+    cfg: TrainConfig,
+    task: envs.Env | None = None,
+    max_vmap: int | None = None,
+    devices: tuple[Any, ...] | None = None,
+) -> Trainer:
     """Builds the pure training functions for ``cfg`` on ``task`` (default:
     ``envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs)``; ``backend="auto"`` is
     resolved first, and ``Trainer.config`` holds the resolved one). Traces only
     ``init``, for the train state's shapes; the chunk is traced when it is compiled.
     ``max_vmap`` caps the environments stepped in one ``jax.vmap`` (default: the
-    task's ``max_vmap``; :mod:`ppo_jax.sweep` lowers it by its own vmap's width).
+    task's ``max_vmap``); ``devices``: where the chunk runs (default: :func:`resolve_devices`).
 
-    ``Trainer.chunk`` runs on ``Trainer.devices``. ``Trainer.iteration`` is one
-    device's iteration: with one device, the whole iteration on all ``num_envs``
-    environments; with several, it runs only inside the chunk's ``shard_map``.
+    ``Trainer.iteration`` is one device's iteration: with one device, the whole iteration on
+    all ``num_envs`` environments; with several, it runs only inside the chunk's ``shard_map``.
     """
     algo = algos.get(cfg.algo)
     cfg = resolve_backend(cfg)
     task = envs.make(cfg.env, backend=cfg.backend, **cfg.env_kwargs) if task is None else task
-    devices = resolve_devices(cfg)
+    devices = resolve_devices(cfg) if devices is None else devices
     n_dev = len(devices)
     axis = AXIS if n_dev > 1 else None
     env = envs.wrap_for_training(task, cfg.num_envs, cfg.episode_length, max_vmap)
@@ -250,8 +224,6 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
     networks = make_networks(cfg, task.action_size, task.action_low, task.action_high)
     ctx = Context(cfg, networks, axis, n_dev)
     learner = algo.make_learner(ctx)
-    rollout = make_rollout(local_env, networks, cfg.unroll_length, cfg.normalize_observations)
-    total = (lambda x: jax.lax.psum(x, axis)) if axis else (lambda x: x)  # noqa: E731
 
     def init(key: jax.Array) -> TrainState:
         key, env_key, pi_key, v_key = jax.random.split(key, 4)
@@ -269,6 +241,23 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
             iteration=jnp.zeros((), jnp.int32),
             hparams=algo.Hyperparams.from_config(cfg),
         )
+
+    iteration = make_iteration(ctx, learner, make_rollout(local_env, networks, cfg.unroll_length))
+
+    def local_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+        """``iterations_per_chunk`` iterations; metrics stacked along a leading axis."""
+        return jax.lax.scan(lambda s, _: iteration(s), state, None, length=cfg.iterations_per_chunk)
+
+    state_shape = jax.eval_shape(init, jax.random.PRNGKey(0))
+    chunk, state_shape = _over_devices(local_chunk, state_shape, devices)
+    return Trainer(cfg, env, networks, init, iteration, chunk, devices, state_shape)
+
+
+def make_iteration(
+    ctx: Context, learner: Learner, rollout: Callable[..., Any]
+) -> Callable[[TrainState], tuple[TrainState, Metrics]]:
+    """One device's iteration: rollout, values, (scaled) rewards, GAE, the update, statistics."""
+    cfg, axis = ctx.cfg, ctx.axis
 
     def iteration(state: TrainState) -> tuple[TrainState, Metrics]:
         hp = state.hparams
@@ -298,49 +287,50 @@ def make_train(cfg: TrainConfig, task: envs.Env | None = None, max_vmap: int | N
             state.params, state.opt_state, samples, state.obs_stats, hp, lr, update_key
         )
         obs_stats = update_stats(state.obs_stats, tr.obs, axis) if cfg.normalize_observations else state.obs_stats
-
-        steps = jnp.float32(cfg.batch_size)
-        metrics = {f"train/{k}": v for k, v in train_metrics.items()}
-        metrics["train/learning_rate"] = lr
-        metrics["train/param_norm"] = optax.global_norm(params)
-        metrics["train/value_mean"] = ctx.mean(values.mean())
-        metrics["train/return_target_mean"] = ctx.mean(returns.mean())
-        sums = total(sums)
-        metrics["episode/count"] = sums.count
-        metrics["episode/return"] = sums.return_sum / jnp.maximum(sums.count, 1.0)
-        metrics["episode/length"] = sums.length_sum / jnp.maximum(sums.count, 1.0)
-        metrics["rollout/reward"] = ctx.mean(tr.reward.mean())
-        metrics["rollout/terminated"] = ctx.mean(tr.terminated.mean())
-        metrics["rollout/truncated"] = ctx.mean(tr.truncated.mean())
-        metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
+        metrics = _metrics(ctx, train_metrics, lr, params, values, returns, tr, sums)
         new_state = TrainState(
             params, opt_state, obs_stats, env_state, return_stats, discounted_return, key, state.iteration + 1, hp
         )
         return new_state, metrics
 
-    def local_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
-        """``iterations_per_chunk`` iterations; metrics stacked along a leading axis."""
-        return jax.lax.scan(lambda s, _: iteration(s), state, None, length=cfg.iterations_per_chunk)
+    return iteration
 
-    state_shape = jax.eval_shape(init, jax.random.PRNGKey(0))
-    if axis:
-        specs, mesh = state_specs(state_shape), device_mesh(devices)
-        # check_vma=False: MJX's solver has lax.cond branches whose outputs differ in
-        # their varying-axis types; every output here is made device-invariant by pmean.
-        chunk = jax.shard_map(
-            local_chunk,
-            mesh=mesh,
-            in_specs=(specs,),
-            out_specs=(specs, PartitionSpec()),
-            check_vma=False,
-        )
-        # Shapes laid out as the compiled chunk's inputs are (Trainer.shardings), so that
-        # a trace of them is the one jit reuses when the chunk is compiled.
-        state_shape = jax.tree.map(
-            lambda x, sharding: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
-            state_shape,
-            state_shardings(state_shape, mesh),
-        )
-    else:
-        chunk = local_chunk
-    return Trainer(cfg, env, networks, init, iteration, chunk, devices, state_shape)
+
+def _metrics(ctx: Context, train: Metrics, lr: jax.Array, params: Params, values, returns, tr, sums) -> Metrics:
+    """The iteration's metrics: the update's (``train/``), the rollout's and its episodes'."""
+    mean = ctx.mean
+    sums = jax.lax.psum(sums, ctx.axis) if ctx.axis else sums  # the episodes of every device
+    metrics = {f"train/{k}": v for k, v in train.items()}
+    metrics["train/learning_rate"] = lr
+    metrics["train/param_norm"] = optax.global_norm(params)
+    metrics["train/value_mean"] = mean(values.mean())
+    metrics["train/return_target_mean"] = mean(returns.mean())
+    metrics["episode/count"] = sums.count
+    metrics["episode/return"] = sums.return_sum / jnp.maximum(sums.count, 1.0)
+    metrics["episode/length"] = sums.length_sum / jnp.maximum(sums.count, 1.0)
+    metrics["rollout/reward"] = mean(tr.reward.mean())
+    metrics["rollout/terminated"] = mean(tr.terminated.mean())
+    metrics["rollout/truncated"] = mean(tr.truncated.mean())
+    steps = jnp.float32(ctx.cfg.batch_size)
+    metrics.update({f"env/{k}": v / steps for k, v in sums.metric_sums.items()})
+    return metrics
+
+
+def _over_devices(local_chunk: Callable[..., Any], state_shape: Any, devices: tuple[Any, ...]) -> tuple[Any, Any]:
+    """``(chunk, state_shape)``: ``local_chunk`` as a ``shard_map`` over ``devices`` (as it is
+    on one), and the state's shapes laid out as the chunk takes them (:meth:`Trainer.shardings`),
+    so that a trace of them is the one jit reuses when the chunk is compiled."""
+    if len(devices) == 1:
+        return local_chunk, state_shape
+    specs, mesh = state_specs(state_shape), device_mesh(devices)
+    # check_vma=False: MJX's solver has lax.cond branches whose outputs differ in
+    # their varying-axis types; every output here is made device-invariant by pmean.
+    chunk = jax.shard_map(
+        local_chunk, mesh=mesh, in_specs=(specs,), out_specs=(specs, PartitionSpec()), check_vma=False
+    )
+    laid_out = jax.tree.map(
+        lambda x, sharding: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+        state_shape,
+        state_shardings(state_shape, mesh),
+    )
+    return chunk, laid_out

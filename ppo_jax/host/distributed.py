@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from ppo_jax.config import TrainConfig
+from ppo_jax.core.program import to_host
 
 #: The config fields of a multi-process launch. They differ between processes (the id)
 #: or between launches, so a run directory's ``config.json`` does not keep them.
@@ -218,23 +219,6 @@ def broadcast_str(text: str, size: int = 1024) -> str:
     buf = np.zeros(size, np.uint8)
     buf[: len(data)] = np.frombuffer(data, np.uint8)
     return bytes(np.asarray(multihost_utils.broadcast_one_to_all(buf))).rstrip(b"\0").decode()
-
-
-def to_host(tree: Any) -> Any:
-    """``tree`` with every array that spans several processes gathered whole into a numpy
-    array on this process (fully addressable arrays are left as they are)."""
-    if not is_multiprocess():
-        return tree
-    from jax.experimental import multihost_utils
-
-    def local(x: Any) -> Any:
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            if x.is_fully_replicated:
-                return np.asarray(x.addressable_data(0))
-            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-        return x
-
-    return jax.tree.map(local, tree)
 
 
 __all__ = ["LAUNCH_FIELDS", "ProcessLost", "agree", "barrier", "broadcast_str", "initialize", "is_primary", "to_host"]

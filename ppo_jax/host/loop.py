@@ -1,14 +1,12 @@
 """The host loop: one loop for one run and for K stacked runs.
 
-A :class:`Program` is the compiled chunk and evaluator of K runs: one run
-(:mod:`ppo_jax.host.run`, K = 1, not vmapped) or a sweep's K runs under
-``jax.vmap`` (:mod:`ppo_jax.host.sweep`). :func:`train` drives either, and is the
-only place each of these lives: the starting state (fresh, or every run's
-checkpoint at the live runs' common latest iteration), the evaluations, the
-metrics rows and in-memory history, count- and time-based checkpoints, signals
-(held for the whole loop, agreed across processes, acted on between chunks),
-divergence (raise for a run, or mark the run and go on for a sweep), a lost peer
-process, the progress bar and the results.
+:func:`drive` takes the program of :func:`ppo_jax.core.program.build` (one run, K = 1, or a
+sweep's K runs) and is the only place each of these lives: the starting state (fresh, or
+every run's checkpoint at the live runs' common latest iteration), the evaluations, the
+metrics rows and in-memory history, count- and time-based checkpoints, signals (held for
+the whole loop, agreed across processes, acted on between chunks), divergence (raise for a
+run, or mark the run and go on for a sweep), a lost peer process, the progress bar and the
+results.
 """
 
 from __future__ import annotations
@@ -18,13 +16,15 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import jax
 import numpy as np
 
+from ppo_jax import algos
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.trainer import Trainer, TrainState, run_keys
+from ppo_jax.core.program import Compiled, Program
+from ppo_jax.core.trainer import TrainState, run_keys
 from ppo_jax.host import distributed
 from ppo_jax.host.checkpoint import Checkpointer
 from ppo_jax.host.files import write_atomic
@@ -33,6 +33,7 @@ from ppo_jax.host.logs import (
     History,
     MetricsLog,
     chunk_rows,
+    eval_row,
     progress_bar,
     progress_fields,
     read_metrics,
@@ -45,47 +46,10 @@ from ppo_jax.host.signals import Interrupted, Signals
 DIVERGED = "DIVERGED"
 
 Metrics = dict[str, np.ndarray]
-Evaluate = Callable[[TrainState], list[dict[str, float]]]
 
 
 class TrainingDiverged(RuntimeError):
     """A loss or the parameters became non-finite; the last good checkpoint is kept."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Compiled:
-    """A program's compiled parts: ``chunk(state) -> (state, metrics)`` (donates its
-    input), ``evaluate(state)`` (one row of ``eval/`` values per run) and what to log."""
-
-    chunk: Callable[[TrainState], tuple[TrainState, Any]]
-    evaluate: Evaluate
-    message: str
-
-
-class Program(Protocol):
-    """What :func:`train` drives: K runs of one trainer."""
-
-    trainer: Trainer  # of one run (the runs share its sizes)
-    k: int
-    devices_per_run: int  # recorded in each checkpoint (a resume on another count is noted)
-
-    def assemble(self, states: Sequence[TrainState], configs: Sequence[TrainConfig]) -> TrainState:
-        """The program's state from the runs' own, with each config's traced settings, placed."""
-        ...
-
-    def metrics_of(self, metrics: Metrics, i: int) -> Metrics:
-        """Run ``i``'s metrics of a chunk (``[iterations_per_chunk]`` each)."""
-        ...
-
-    def runs_of(self, state: TrainState) -> list[TrainState]:
-        """Each run's state as it lies on the devices (what its checkpoint saves)."""
-        ...
-
-    def states_of(self, state: TrainState) -> list[TrainState]:
-        """Each run's state, whole on this process."""
-        ...
-
-    def compile(self, state: TrainState, eval_keys: Sequence[jax.Array]) -> Compiled: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,19 +82,16 @@ def finite_check(metrics: Metrics, first_iteration: int) -> str | None:
     return None
 
 
-def _diverged(problem: str, checkpointer: Checkpointer | None, last_saved: int) -> TrainingDiverged:
+def _diverged(problem: str, cfg: TrainConfig, checkpointer: Checkpointer | None, last_saved: int) -> TrainingDiverged:
     saved = (
         f"the last good checkpoint (iteration {last_saved}) in {checkpointer.directory} is intact"
         if checkpointer and last_saved >= 0
         else "nothing was saved"
     )
-    return TrainingDiverged(
-        f"training stopped: {problem}; {saved}. "
-        "Try a lower --learning-rate, a lower --max-grad-norm (or --target-kl for trpo), or --reward-scale below 1."
-    )
+    return TrainingDiverged(f"training stopped: {problem}; {saved}. Try {algos.get(cfg.algo).DIVERGENCE_ADVICE}.")
 
 
-class _Saves:
+class _Checkpoints:
     """When checkpoints are due (every ``checkpoint_every`` iterations, every
     ``checkpoint_minutes``), writing them for the live runs, and the last one of each."""
 
@@ -152,7 +113,7 @@ class _Saves:
             i for i, c in enumerate(self.checkpointers) if c is not None and not skip[i] and self.last[i] != iteration
         ]
         if runs:
-            states = self.program.runs_of(state)
+            states = self.program.run_states(state)
             for i in runs:
                 self.checkpointers[i].save(iteration, states[i], self.record)
                 self.last[i] = iteration
@@ -188,7 +149,7 @@ def _start(
     return program.assemble(states, [r.config for r in runs]), start, diverged
 
 
-class _Books:
+class _Records:
     """The runs' bookkeeping on the host: their logs and in-memory history, evaluations,
     divergence, last training returns and the progress bar."""
 
@@ -278,7 +239,7 @@ class _Books:
 
     def results(self, program: Program, state: TrainState) -> list[TrainResult]:
         out = []
-        for r, run_state, history in zip(self.runs, program.states_of(state), self.histories, strict=True):
+        for r, run_state, history in zip(self.runs, program.host_states(state), self.histories, strict=True):
             metrics = read_metrics(r.run_dir) if r.run_dir is not None and self.primary else history.arrays()
             out.append(result(r.config, program.trainer, run_state, metrics, r.run_dir))
         return out
@@ -313,7 +274,21 @@ def _write_configs(runs: Sequence[Run]) -> None:
         write_atomic(writable(r.run_dir, "run directory") / "config.json", launchless.to_json())
 
 
-def train(
+def evaluate(compiled: Compiled, state: TrainState) -> list[dict[str, float]]:
+    """One row of ``eval/`` values per run."""
+    return [eval_row(e.returns, e.lengths) for e in compiled.evaluate(state)]
+
+
+@dataclasses.dataclass
+class _Position:
+    """Where the runs are: their state (donated to each chunk) and the live runs' iteration
+    (a diverged run restored from an older checkpoint lags)."""
+
+    state: TrainState
+    iteration: int
+
+
+def drive(
     program: Program,
     runs: Sequence[Run],
     *,
@@ -332,52 +307,26 @@ def train(
     each run's metrics, each run's evaluation or None)`` is called after every chunk.
     """
     t_setup = time.perf_counter()
-    cfg, k = runs[0].config, program.k
+    cfg = runs[0].config
     home = home or runs[0].run_dir
     checkpointers, state, start, diverged, compiled = _prepare(program, runs, home, resuming, changes, log)
     chunks = max(0, math.ceil((cfg.num_iterations - start) / cfg.iterations_per_chunk))
-    it = start  # the live runs' iteration (a diverged run restored from an older checkpoint lags)
-    saves = _Saves(cfg, checkpointers, program, start if start else -1)
-    raises = (
-        (lambda i, problem: _diverged(problem, checkpointers[i], saves.last[i])) if on_divergence == "raise" else None
-    )
+    at = _Position(state, start)
+    saves = _Checkpoints(cfg, checkpointers, program, start if start else -1)
+    raises = None
+    if on_divergence == "raise":
+        raises = lambda i, problem: _diverged(problem, cfg, checkpointers[i], saves.last[i])  # noqa: E731
     lost = False
     with Signals() as signals:
-        books = _Books(runs, compiled, start, diverged, log)
+        records = _Records(runs, compiled, start, diverged, log)
         try:
             if chunks:
-                books.first_evaluation(compiled.evaluate(state), chunks)
+                records.first_evaluation(evaluate(compiled, state), chunks)
             wall0 = time.perf_counter()
-            # Signals are held throughout and act between chunks, once every process knows of
-            # them (a process that stopped alone would leave the others in a collective).
-            with signals.deferred(reraise=False):
-                for c in range(chunks):
-                    it0, is_last = it, c == chunks - 1
-                    state, metrics = compiled.chunk(state)  # donates its input: a signal must not land in between
-                    metrics = jax.device_get(metrics)
-                    mine = [program.metrics_of(metrics, i) for i in range(k)]
-                    books.check(mine, it0, raises)
-                    due = is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0)
-                    ev = compiled.evaluate(state) if due else None
-                    wall = time.perf_counter() - wall0
-                    books.record(mine, it0, wall, ev)
-                    it = it0 + cfg.iterations_per_chunk
-                    # One small collective per chunk: any process's signal, process 0's clock.
-                    flags = distributed.agree([signals.take() or 0, saves.due(it)])
-                    if flags[:, 0].any():
-                        raise Interrupted(int(flags[:, 0][flags[:, 0] > 0][0]))
-                    if not is_last and flags[0, 1]:
-                        saves.save(state, it, diverged)
-                    books.progress(it, wall, mine)
-                    if after_chunk is not None:
-                        after_chunk(it, mine, ev)
-                saves.save(state, it, diverged)
-            signum = signals.take()  # one that came during the last save: the runs are saved and done
-            if signum is not None:
-                raise Interrupted(signum)
+            _train_chunks(program, compiled, at, chunks, records, saves, signals, raises, after_chunk)
         except KeyboardInterrupt as err:
             with signals.deferred(reraise=False):  # a second Ctrl-C or SIGTERM does not cut the save
-                log("\n" + _save_interrupted(program, saves, state, it, diverged, err, home))
+                log("\n" + _save_interrupted(program, saves, at.state, at.iteration, diverged, err, home))
             raise
         except (jax.errors.JaxRuntimeError, ValueError) as err:
             if not distributed.lost_peer(err):
@@ -385,26 +334,73 @@ def train(
             lost = True
             raise _process_lost(err, saves, home) from err
         finally:
-            books.close()
+            records.close()
             for ckpt in checkpointers:
                 if ckpt is not None and not lost:  # closing syncs with the other processes
                     ckpt.close()
-
     wall = time.perf_counter() - wall0
+    _log_summary(records, program.k, cfg, start, at.iteration, wall, time.perf_counter() - t_setup - wall, log)
+    return Outcome(records.results(program, at.state), diverged, wall)
+
+
+def _train_chunks(
+    program: Program,
+    compiled: Compiled,
+    at: _Position,
+    chunks: int,
+    records: _Records,
+    saves: _Checkpoints,
+    signals: Signals,
+    raises: Callable[[int, str], Exception] | None,
+    after_chunk: AfterChunk | None,
+) -> None:
+    """The chunks, each followed by its checks, evaluation, rows, save and signals. Signals are
+    held throughout and act between chunks, once every process knows of them (a process that
+    stopped alone would leave the others in a collective)."""
+    cfg, wall0 = records.cfg, time.perf_counter()
+    with signals.deferred(reraise=False):
+        for c in range(chunks):
+            it0, is_last = at.iteration, c == chunks - 1
+            at.state, metrics = compiled.chunk(at.state)  # donates its input: a signal must not land in between
+            metrics = jax.device_get(metrics)
+            per_run = [program.run_metrics(metrics, i) for i in range(program.k)]
+            records.check(per_run, it0, raises)
+            due = is_last or (cfg.eval_every and (c + 1) % cfg.eval_every == 0)
+            evaluation = evaluate(compiled, at.state) if due else None
+            wall = time.perf_counter() - wall0
+            records.record(per_run, it0, wall, evaluation)
+            at.iteration = it0 + cfg.iterations_per_chunk
+            # One small collective per chunk: any process's signal, process 0's clock.
+            flags = distributed.agree([signals.take() or 0, saves.due(at.iteration)])
+            if flags[:, 0].any():
+                raise Interrupted(int(flags[:, 0][flags[:, 0] > 0][0]))
+            if not is_last and flags[0, 1]:
+                saves.save(at.state, at.iteration, records.diverged)
+            records.progress(at.iteration, wall, per_run)
+            if after_chunk is not None:
+                after_chunk(at.iteration, per_run, evaluation)
+        saves.save(at.state, at.iteration, records.diverged)
+    signum = signals.take()  # one that came during the last save: the runs are saved and done
+    if signum is not None:
+        raise Interrupted(signum)
+
+
+def _log_summary(
+    records: _Records, k: int, cfg: TrainConfig, start: int, it: int, wall: float, setup: float, log: Any
+) -> None:
     steps = (it - start) * cfg.batch_size
-    if k == 1 and len(books.evals) > 1:
-        first, last = books.evals[0][0]["eval/return"], books.evals[-1][0]["eval/return"]
+    if k == 1 and len(records.evals) > 1:
+        first, last = records.evals[0][0]["eval/return"], records.evals[-1][0]["eval/return"]
         log(
             f"first evaluation return {first:.2f} -> last {last:.2f} ({steps:,} env steps in {wall:.0f}s, "
-            f"{steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {time.perf_counter() - t_setup - wall:.0f}s)"
+            f"{steps / max(wall, 1e-9):,.0f} steps/s; setup+compile {setup:.0f}s)"
         )
     elif k > 1:
         rate = k * steps / max(wall, 1e-9)
         log(f"{k} runs x {it * cfg.batch_size:,} env steps in {wall:.0f}s ({rate:,.0f} steps/s in all)")
-    return Outcome(books.results(program, state), diverged, wall)
 
 
-def _process_lost(err: BaseException, saves: _Saves, where: Path | None) -> distributed.ProcessLost:
+def _process_lost(err: BaseException, saves: _Checkpoints, where: Path | None) -> distributed.ProcessLost:
     ckpt = saves.checkpointers[0]
     # What is on disk, not what this process last saved: the peer may have died inside a save.
     last = ckpt.committed_latest() if ckpt is not None else None
@@ -426,7 +422,7 @@ def _mean(xs: Sequence[float]) -> float:
 
 def _save_interrupted(
     program: Program,
-    saves: _Saves,
+    saves: _Checkpoints,
     state: TrainState,
     iteration: int,
     diverged: Sequence[str | None],
@@ -438,7 +434,7 @@ def _save_interrupted(
     why = f"interrupted by {err.args[0]}" if isinstance(err, Interrupted) else "interrupted"
     if all(c is None for c in saves.checkpointers):
         return f"{why}: nothing saved (no output directory)"
-    params = [s.params for s in program.states_of(state)]
+    params = [s.params for s in program.host_states(state)]
     finite = [all(np.isfinite(x).all() for x in jax.tree.leaves(p)) for p in params]
     ok = [f and not d for f, d in zip(finite, diverged, strict=True)]
     if any(ok):

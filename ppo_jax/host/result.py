@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.evaluator import make_policy
 from ppo_jax.core.networks import Networks
 from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys
 from ppo_jax.host.checkpoint import Checkpointer
@@ -51,8 +50,8 @@ class TrainResult:
 
 def deterministic_policy(trainer: Trainer, state: TrainState) -> Callable[[Any], np.ndarray]:
     """Binds the final parameters and normaliser into a jitted ``policy(obs) -> action``."""
-    apply = jax.jit(make_policy(trainer.networks, trainer.config.normalize_observations))
-    params, stats = state.params["policy"], state.obs_stats
+    apply = jax.jit(trainer.networks.act)
+    params, stats = state.policy_params, state.obs_stats
 
     def policy(obs: Any) -> np.ndarray:
         return np.asarray(apply(params, stats, jnp.asarray(obs, jnp.float32)))

@@ -1,83 +1,24 @@
-"""One run: ``ppo_jax.train(cfg)`` / ``python -m ppo_jax.train``.
-
-The run's program is the trainer's chunk as it is (K = 1, not vmapped, the env
-batch split over ``cfg.num_devices``), compiled ahead of time with its
-evaluator; :func:`ppo_jax.host.loop.train` drives it.
-"""
+"""One run: ``ppo_jax.train(cfg)`` / ``python -m ppo_jax.train``: the program of one run
+(:func:`ppo_jax.core.program.build`, K = 1), driven by :func:`ppo_jax.host.loop.drive`."""
 
 from __future__ import annotations
 
-import dataclasses
-import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 
-import jax
 import numpy as np
 
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.evaluator import make_evaluator
-from ppo_jax.core.trainer import Trainer, TrainState, make_train, resolve_backend
+from ppo_jax.core import program
+from ppo_jax.core.trainer import resolve_backend
 from ppo_jax.host import distributed, loop
-from ppo_jax.host.logs import check_wandb, eval_row
+from ppo_jax.host.logs import check_wandb
 from ppo_jax.host.result import TrainResult
 from ppo_jax.host.rundir import open_run_dir, traced_changes
 
 ProgressFn = Callable[[int, Mapping[str, float]], None]
 
 
-@dataclasses.dataclass(frozen=True)
-class OneRun:
-    """A :class:`~ppo_jax.host.loop.Program` of one run."""
-
-    trainer: Trainer
-    k: int = 1
-
-    @property
-    def devices_per_run(self) -> int:
-        return len(self.trainer.devices)
-
-    def assemble(self, states: Sequence[TrainState], configs: Sequence[TrainConfig]) -> TrainState:
-        (state,), (cfg,) = states, configs
-        return self.trainer.place(state.replace(hparams=type(state.hparams).from_config(cfg)))
-
-    def metrics_of(self, metrics: loop.Metrics, i: int) -> loop.Metrics:
-        return metrics
-
-    def runs_of(self, state: TrainState) -> list[TrainState]:
-        return [state]
-
-    def states_of(self, state: TrainState) -> list[TrainState]:
-        return [distributed.to_host(state)]
-
-    def compile(self, state: TrainState, eval_keys: Sequence[jax.Array]) -> loop.Compiled:
-        trainer, cfg = self.trainer, self.trainer.config
-        t0 = time.perf_counter()
-        chunk = trainer.compile_chunk(state)
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        play = make_evaluator(
-            trainer.env.unwrapped, trainer.networks, cfg.num_eval_envs, cfg.normalize_observations, cfg.episode_length
-        )
-        (key,) = eval_keys
-        compiled = jax.jit(play).lower(state.params["policy"], state.obs_stats, key).compile()
-
-        def evaluate(state: TrainState) -> list[dict[str, float]]:
-            nonlocal key
-            key, now = jax.random.split(key)
-            res = jax.device_get(compiled(state.params["policy"], state.obs_stats, now))
-            return [eval_row(res.returns, res.lengths)]
-
-        message = (
-            f"{cfg.env} ({cfg.algo}): compiled the training chunk in {compile_s:.1f}s and the evaluator in "
-            f"{time.perf_counter() - t0:.1f}s ({cfg.num_envs} envs x {cfg.unroll_length} steps, "
-            f"{cfg.iterations_per_chunk} iterations per chunk"
-            f"{f', on {len(trainer.devices)} devices' if len(trainer.devices) > 1 else ''}"
-            f"{f' of {jax.process_count()} processes' if jax.process_count() > 1 else ''})"
-        )
-        return loop.Compiled(chunk, evaluate, message)
-
-
-def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
+def train_run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
     """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
 
     ``progress_fn(env_steps, metrics)`` is called after every compiled chunk
@@ -105,8 +46,8 @@ def run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callabl
             last = {k: float(np.asarray(v)[-1]) for k, v in metrics[0].items()}
             progress_fn(iteration * cfg.batch_size, {**last, **(ev[0] if ev else {})})
 
-    outcome = loop.train(
-        OneRun(make_train(cfg)),
+    outcome = loop.drive(
+        program.build(cfg),
         [loop.Run(cfg, run_dir)],
         resuming=saved is not None,
         changes=traced_changes(saved, cfg) if saved is not None else (),

@@ -4,9 +4,9 @@ program, the chunk of :mod:`ppo_jax.core.trainer` under ``jax.vmap`` over the ru
 
 Sizes are static and shared; what differs between runs (the seed, and the traced
 settings of :data:`ppo_jax.config.TRACED_FIELDS`) is data in the stacked train
-state, so nothing recompiles per run. :class:`StackedRuns` is the program
-:func:`ppo_jax.host.loop.train` drives; a run whose losses or parameters become
-non-finite is marked diverged there and the others go on.
+state, so nothing recompiles per run. The program is :func:`ppo_jax.core.program.build`'s
+for K runs, driven by :func:`ppo_jax.host.loop.drive`; a run whose losses or parameters
+become non-finite is marked diverged there and the others go on.
 """
 
 from __future__ import annotations
@@ -15,25 +15,19 @@ import dataclasses
 import itertools
 import json
 import math
-import operator
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
-from envs.wrappers import largest_divisor
 from ppo_jax.config import TRACED_FIELDS, TrainConfig
-from ppo_jax.core.evaluator import make_evaluator
-from ppo_jax.core.trainer import AXIS, Trainer, TrainState, device_mesh, make_train, resolve_backend
+from ppo_jax.core import program
+from ppo_jax.core.trainer import resolve_backend
 from ppo_jax.host import distributed, loop
 from ppo_jax.host.checkpoint import committed_steps
 from ppo_jax.host.files import write_atomic
-from ppo_jax.host.logs import eval_row
 from ppo_jax.host.result import TrainResult
 from ppo_jax.host.rundir import (
     check_dir_name,
@@ -62,7 +56,7 @@ class RunSummary:
 
 @dataclasses.dataclass
 class SweepResult:
-    """What a sweep produced: one :class:`~ppo_jax.runner.TrainResult` per run (a
+    """What a sweep produced: one :class:`~ppo_jax.host.result.TrainResult` per run (a
     diverged run's is its last finite state), their summaries, the sweep's wall time."""
 
     configs: list[TrainConfig]
@@ -114,121 +108,10 @@ def run_name(cfg: TrainConfig, swept: Sequence[str]) -> str:
     return "_".join(parts)
 
 
-# --------------------------------------------------------------------------- the program
-
-
-def over_runs(fn: Callable[..., Any], n: int, group: int) -> Callable[..., Any]:
-    """``fn`` over the leading (run) axis of its arguments: ``vmap`` in groups of ``group``."""
-    if group == n:
-        return jax.vmap(fn)
-
-    def mapped(*args: Any) -> Any:
-        split = lambda x: x.reshape((n // group, group) + x.shape[1:])  # noqa: E731
-        out = jax.lax.map(lambda a: jax.vmap(fn)(*a), jax.tree.map(split, args))
-        return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), out)
-
-    return mapped
-
-
-def stack(trees: Sequence[Any]) -> Any:
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
-@dataclasses.dataclass(frozen=True)
-class StackedRuns:
-    """A :class:`~ppo_jax.host.loop.Program` of K runs: each steps its whole env batch on
-    one device, the runs spread over the devices when their number divides; ``group``
-    runs are vmapped together on a device, more are ``lax.map``-ped in groups of it."""
-
-    trainer: Trainer
-    k: int
-    devices: tuple[Any, ...]
-    group: int
-    chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
-    evaluate: Callable[[Any, Any, jax.Array], Any]
-    devices_per_run: int = 1
-
-    @classmethod
-    def build(cls, base: TrainConfig, k: int) -> StackedRuns:
-        import envs
-
-        task = envs.make(base.env, backend=base.backend, **base.env_kwargs)
-        if base.backend == "native":
-            n_dev = 1  # one mujoco.batch call steps every env of every run
-        else:
-            available = len(jax.local_devices())
-            n_dev = min(available, base.num_devices or available)
-            while k % n_dev:
-                n_dev -= 1
-        local = k // n_dev
-        # The envs of all runs on one device count against the task's max_vmap.
-        limit = getattr(task, "max_vmap", None)
-        group = local if limit is None else largest_divisor(local, limit)
-        inner = None if limit is None else max(1, limit // group)
-        trainer = make_train(base.replace(num_devices=1), task=task, max_vmap=inner)
-        play = make_evaluator(
-            task, trainer.networks, base.num_eval_envs, base.normalize_observations, base.episode_length, inner
-        )
-        chunk, evaluate = over_runs(trainer.chunk, local, group), over_runs(play, local, group)
-        devices = tuple(jax.local_devices()[:n_dev])
-        if n_dev > 1:
-            mesh, split = device_mesh(devices), PartitionSpec(AXIS)
-            chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(split,), out_specs=(split, split), check_vma=False)
-            evaluate = jax.shard_map(
-                evaluate, mesh=mesh, in_specs=(split, split, split), out_specs=split, check_vma=False
-            )
-        return cls(trainer, k, devices, group, jax.jit(chunk, donate_argnums=0), jax.jit(evaluate))
-
-    def place(self, tree: Any) -> Any:
-        if len(self.devices) == 1:
-            return jax.device_put(tree, self.devices[0])
-        # a jitted identity, as Trainer.place does (a device_put across host devices can hang)
-        split = NamedSharding(device_mesh(self.devices), PartitionSpec(AXIS))
-        return jax.jit(lambda t: t, out_shardings=jax.tree.map(lambda _: split, tree))(tree)
-
-    def assemble(self, states: Sequence[TrainState], configs: Sequence[TrainConfig]) -> TrainState:
-        # One init per run, not a vmap of it: the orthogonal initialisers' QR under vmap is
-        # jaxlib's batched LAPACK, which can hang on several host devices (see max_vmap).
-        hparams = stack([type(s.hparams).from_config(c) for s, c in zip(states, configs, strict=True)])
-        return self.place(stack(states).replace(hparams=hparams))
-
-    def metrics_of(self, metrics: loop.Metrics, i: int) -> loop.Metrics:
-        return {name: v[i] for name, v in metrics.items()}
-
-    def runs_of(self, state: TrainState) -> list[TrainState]:
-        return [jax.tree.map(operator.itemgetter(i), state) for i in range(self.k)]
-
-    def states_of(self, state: TrainState) -> list[TrainState]:
-        host = jax.device_get(state)
-        return [jax.tree.map(operator.itemgetter(i), host) for i in range(self.k)]
-
-    def compile(self, state: TrainState, eval_keys: Sequence[jax.Array]) -> loop.Compiled:
-        t0 = time.perf_counter()
-        chunk = self.chunk.lower(state).compile()
-        compile_s = time.perf_counter() - t0
-        keys = self.place(jnp.stack(list(eval_keys)))
-        evaluate = self.evaluate.lower(state.params["policy"], state.obs_stats, keys).compile()
-        split = jax.jit(jax.vmap(jax.random.split))
-
-        def evaluate_runs(state: TrainState) -> list[dict[str, float]]:
-            nonlocal keys
-            both = split(keys)
-            keys, now = self.place(both[:, 0]), self.place(both[:, 1])
-            res = jax.device_get(evaluate(state.params["policy"], state.obs_stats, now))
-            return [eval_row(res.returns[i], res.lengths[i]) for i in range(self.k)]
-
-        cfg = self.trainer.config
-        message = (
-            f"{self.k} runs of {cfg.env} ({cfg.algo}): compiled in {compile_s:.1f}s ({cfg.num_envs} envs x "
-            f"{cfg.unroll_length} steps per run, {len(self.devices)} device(s), runs vmapped {self.group} at a time)"
-        )
-        return loop.Compiled(chunk, evaluate_runs, message)
-
-
 # --------------------------------------------------------------------------- the driver
 
 
-def sweep(
+def train_sweep(
     cfg: TrainConfig,
     seeds: int | Sequence[int] = 3,
     values: Mapping[str, Sequence[Any]] | None = None,
@@ -282,14 +165,9 @@ def sweep(
         if progress_fn is not None:
             progress_fn(iteration * base.batch_size, base.num_iterations * base.batch_size)
 
-    # Whether PPO's epochs can stop early shapes the program (ppo.minibatch_step); the bound itself is
-    # traced, so one program serves every run once any run has one (a run without gets +inf).
-    bounded = next((c.target_kl for c in configs if c.target_kl is not None), None)
-    shaping = base if base.target_kl is not None or bounded is None else base.replace(target_kl=bounded)
-    program = StackedRuns.build(shaping, len(configs))
     log(f"sweep of {len(configs)} runs ({', '.join(swept) or 'seeds'}) in {sweep_dir or 'memory'}")
-    outcome = loop.train(
-        program,
+    outcome = loop.drive(
+        program.build(base, len(configs), configs),
         runs,
         home=sweep_dir,
         resuming=resuming,

@@ -84,11 +84,8 @@ def policy_function(result: Any) -> Callable[[Any], Any]:
     parameters and normaliser closed over as host constants."""
     import jax
 
-    from ppo_jax.core.evaluator import make_policy
-
-    apply = make_policy(result.networks, result.config.normalize_observations)
-    params, stats = jax.device_get((result.state.params["policy"], result.state.obs_stats))
-    return lambda obs: apply(params, stats, obs)
+    params, stats = jax.device_get((result.state.policy_params, result.state.obs_stats))
+    return lambda obs: result.networks.act(params, stats, obs)
 
 
 def export_policy(result: Any, platforms: Sequence[str] = DEFAULT_PLATFORMS) -> tuple[Any, dict[str, Any]]:

@@ -10,7 +10,7 @@ run's evaluations do.
 
 :class:`Score` is what a scoring returns (the episodes' returns and lengths
 on the host, with their summary); it is not the compiled evaluator's
-:class:`~ppo_jax.core.evaluator.EpisodeStats`, whose arrays stay on the device.
+:class:`~ppo_jax.core.evaluator.EvalEpisodes`, whose arrays stay on the device.
 """
 
 from __future__ import annotations
@@ -166,9 +166,9 @@ def evaluate(
         else {k: v for k, v in cfg.env_kwargs.items() if k not in envs.PHYSICS_OPTIONS}
     )
     task = envs.make(cfg.env, backend=backend, **kwargs)
-    evaluator = make_evaluator(task, result.networks, episodes, cfg.normalize_observations, cfg.episode_length)
+    evaluator = make_evaluator(task, result.networks, episodes, cfg.episode_length)
     res = jax.device_get(
-        jax.jit(evaluator)(result.state.params["policy"], result.state.obs_stats, jax.random.PRNGKey(seed))
+        jax.jit(evaluator)(result.state.policy_params, result.state.obs_stats, jax.random.PRNGKey(seed))
     )
     return Score(cfg.env, backend, np.asarray(res.returns, np.float64), np.asarray(res.lengths))
 
