@@ -385,3 +385,53 @@ def test_a_module_over_the_limit_is_found():
     assert long_modules({"ppo_jax/host/fake.py": over}) == [f"ppo_jax/host/fake.py: {MAX_LINES + 1} lines"]
     assert not long_modules({"ppo_jax/host/fake.py": at})
     assert not long_modules({next(iter(TABLES)): over})  # the table's exception, and only it
+
+
+#: The most characters the two docs a newcomer reads first may hold: the README (what the
+#: project is, the quick start, the commands, the API, one results table) and
+#: docs/ARCHITECTURE.md (the tree, the layers, one iteration's data path, the rules).
+READING = {"README.md": 10_000, "docs/ARCHITECTURE.md": 12_000}
+
+
+def opening_problem(text: str) -> str | None:
+    """Why a doc does not open with prose after its ``# Title`` line and a blank line, or
+    None: the first paragraph must say what the doc is for, not be a heading, a table, a
+    list, a quote or a code block."""
+    lines = text.splitlines()
+    if not lines or not lines[0].startswith("# "):
+        return "no '# Title' first line"
+    if len(lines) < 3 or lines[1].strip():
+        return "no blank line after the title"
+    first = lines[2].lstrip()
+    if not first:
+        return "more than one blank line after the title"
+    for mark, kind in (("#", "a heading"), ("|", "a table"), ("```", "a code block"), (">", "a quote")):
+        if first.startswith(mark):
+            return f"opens with {kind}"
+    if first[:2] in ("- ", "* ", "+ ") or first.split(" ")[0].rstrip(".)").isdigit():
+        return "opens with a list"
+    return None
+
+
+def test_readme_and_architecture_stay_a_reading():
+    for name, most in READING.items():
+        size = len((ROOT / name).read_text())
+        assert size <= most, f"{name}: {size} characters, more than {most}"
+    docs = sorted((ROOT / "docs").glob("*.md"))
+    assert docs
+    wrong = [f"docs/{p.name}: {why}" for p in docs if (why := opening_problem(p.read_text()))]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_a_doc_that_opens_without_prose_is_found():
+    assert opening_problem("# T\n\nWhat this doc is for.\n\n## A\n") is None
+    for text in (
+        "# T\n\n```\npytest\n```\n",
+        "# T\n\n## A\n",
+        "# T\n\n| a | b |\n",
+        "# T\n\n- a\n",
+        "# T\n\n1. a\n",
+        "# T\nprose\n",
+        "T\n\nprose\n",
+    ):
+        assert opening_problem(text), text
