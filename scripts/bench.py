@@ -129,7 +129,7 @@ import ppo_jax  # first: sets XLA_FLAGS (one host device per core) and PJRT_NPRO
 
 import envs
 from ppo_jax.config import TrainConfig
-from ppo_jax.core.trainer import make_train, resolve_devices, run_keys
+from ppo_jax.core.trainer import Trainer, make_train, resolve_devices, run_keys
 
 sys.path.insert(0, str(Path(__file__).parent))  # the modules beside this script, also when it is imported by path
 from bench_phases import (  # noqa: E402
@@ -259,6 +259,103 @@ def as_raw_jit(row: Row) -> Row:
 _ROWS: list[Row] = []
 
 
+def row_config(
+    env: str,
+    num_envs: int,
+    brax: bool,
+    iterations_per_chunk: int | None,
+    num_devices: int | None,
+    backend: str,
+    layout: str,
+) -> tuple[TrainConfig, dict[str, Any]]:
+    """The row's config and its layout settings, after printing the Brax note (if any) and the layout line."""
+    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
+    if note:
+        print(f"[{env} {num_envs}] {note}", flush=True)
+    settings = layout_settings(cfg)
+    print(f"[{env} {num_envs}] {describe_layout(layout, settings)}", flush=True)
+    return cfg, settings
+
+
+def first_columns(
+    env: str,
+    num_envs: int,
+    cfg: TrainConfig,
+    task: envs.Env,
+    n_dev: int,
+    backend: str,
+    layout: str,
+    settings: dict[str, Any],
+    iterations: int,
+) -> Row:
+    """The row's columns known before any measurement: what ran, on how many devices, with which layout."""
+    return {
+        "backend": backend,
+        "env": env,
+        "num_envs": num_envs,
+        "num_devices": n_dev,
+        "solver": solver_name(task),
+        "layout": layout,
+        "layout_settings": settings,
+        "num_minibatches": cfg.num_minibatches,
+        "unroll_length": cfg.unroll_length,
+        "update_epochs": cfg.update_epochs,
+        "steps_per_chunk": cfg.steps_per_chunk,
+        "timed_env_steps": iterations * cfg.steps_per_chunk,
+    }
+
+
+def our_phases(
+    trainer: Trainer,
+    cfg: TrainConfig,
+    task: envs.Env,
+    key: Any,
+    iterations: int,
+    build_s: float,
+    native: bool,
+    memory: bool,
+) -> list[tuple[str, Callable[[], Row]]]:
+    """The named measurements of our code, in the order they run (``memory``: only the memory one)."""
+    if memory:
+        return [("memory", lambda: measure_memory(trainer, build_s))]
+    calls = iterations * cfg.iterations_per_chunk  # the env steps of the trainer's timed part
+    phases: list[tuple[str, Callable[[], Row]]] = [
+        ("raw", lambda: (measure_native_raw if native else measure_raw)(trainer, task, key, calls)),
+        ("rollout", lambda: measure_rollout(trainer, task, key, calls)),
+        ("trainer", lambda: measure_trainer(trainer, key, iterations, build_s)),
+    ]
+    if native:
+        phases.insert(1, ("raw_jit", lambda: as_raw_jit(measure_raw(trainer, task, key, calls))))
+    return phases
+
+
+def brax_phases(
+    row: Row, cfg: TrainConfig, task: envs.Env, n_dev: int, iterations: int, brax: bool, native: bool
+) -> list[tuple[str, Callable[[], Row]]]:
+    """Brax's measurement as a one-phase list, or none, with why recorded in ``row`` (and printed on a stall)."""
+    stall = brax_stalls(task, row["num_envs"] // n_dev) if brax else None
+    if brax and not stall:
+        return [
+            ("brax", lambda: {**measure_brax(cfg, task, n_dev, iterations), "peak_rss_mb_after_brax": peak_rss_mb()})
+        ]
+    skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax or --memory"
+    row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=skipped)
+    if stall:
+        print(f"[{row['env']} {row['num_envs']}] Brax skipped: {stall}", flush=True)
+    return []
+
+
+def add_ratios(row: Row, native: bool) -> None:
+    """Adds the ratio columns to a measured throughput row (trainer over raw, native over mjx, ours over Brax)."""
+    row["trainer_over_raw"] = row["trainer_steps_per_s"] / row["raw_steps_per_s"]
+    env, num_envs = row["env"], row["num_envs"]
+    mjx_row = next((r for r in _ROWS if r["backend"] == "mjx" and r["num_envs"] == num_envs and r["env"] == env), None)
+    if native and mjx_row:
+        row["native_over_mjx_trainer"] = row["trainer_steps_per_s"] / mjx_row["trainer_steps_per_s"]
+    brax_rate = row["brax_steps_per_s"]
+    row["trainer_over_brax"] = row["trainer_steps_per_s"] / brax_rate if brax_rate else None
+
+
 def measure(
     env: str,
     num_envs: int,
@@ -275,67 +372,27 @@ def measure(
     native = backend == "native"
     brax = brax and not native and not memory
     num_devices = 1 if memory else num_devices
-    cfg, note = make_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
-    if note:
-        print(f"[{env} {num_envs}] {note}", flush=True)
-    settings = layout_settings(cfg)
-    print(f"[{env} {num_envs}] {describe_layout(layout, settings)}", flush=True)
+    cfg, settings = row_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
     task = envs.make(cfg.env, backend=backend, **cfg.env_kwargs)
     t0 = time.perf_counter()
     trainer = make_train(cfg, task, max_vmap=num_envs if memory else None)
     build_s = time.perf_counter() - t0
     n_dev = len(trainer.devices)
     key = run_keys(cfg.seed)[0]  # the init key of the run --seed trains
-    calls = iterations * cfg.iterations_per_chunk  # the env steps of the trainer's timed part
-    row: Row = {
-        "backend": backend,
-        "env": env,
-        "num_envs": num_envs,
-        "num_devices": n_dev,
-        "solver": solver_name(task),
-        "layout": layout,
-        "layout_settings": settings,
-        "num_minibatches": cfg.num_minibatches,
-        "unroll_length": cfg.unroll_length,
-        "update_epochs": cfg.update_epochs,
-        "steps_per_chunk": cfg.steps_per_chunk,
-        "timed_env_steps": iterations * cfg.steps_per_chunk,
-    }
-    phases: list[tuple[str, Callable[[], Row]]] = [
-        ("raw", lambda: (measure_native_raw if native else measure_raw)(trainer, task, key, calls)),
-        ("rollout", lambda: measure_rollout(trainer, task, key, calls)),
-        ("trainer", lambda: measure_trainer(trainer, key, iterations, build_s)),
-    ]
-    if native:
-        phases.insert(1, ("raw_jit", lambda: as_raw_jit(measure_raw(trainer, task, key, calls))))
-    if memory:
-        phases = [("memory", lambda: measure_memory(trainer, build_s))]
-    stall = brax_stalls(task, num_envs // n_dev) if brax else None
-    if brax and not stall:
-        phases.append(
-            ("brax", lambda: {**measure_brax(cfg, task, n_dev, iterations), "peak_rss_mb_after_brax": peak_rss_mb()})
-        )
-    else:
-        skipped = "native backend (Brax runs on the mjx rows)" if native else stall or "--no-brax or --memory"
-        row.update(brax_steps_per_s=None, brax_compile_s=None, brax_skipped=skipped)
-        if stall:
-            print(f"[{env} {num_envs}] Brax skipped: {stall}", flush=True)
+    row = first_columns(env, num_envs, cfg, task, n_dev, backend, layout, settings, iterations)
+    phases = our_phases(trainer, cfg, task, key, iterations, build_s, native, memory)
+    phases += brax_phases(row, cfg, task, n_dev, iterations, brax, native)
     for name, run in phases:
         print(f"[{env} {num_envs}] {name} ...", flush=True)
         row.update(run())
     row["peak_rss_mb"] = peak_rss_mb()
-    if memory:
-        return row
-    row["trainer_over_raw"] = row["trainer_steps_per_s"] / row["raw_steps_per_s"]
-    mjx_row = next((r for r in _ROWS if r["backend"] == "mjx" and r["num_envs"] == num_envs and r["env"] == env), None)
-    if native and mjx_row:
-        row["native_over_mjx_trainer"] = row["trainer_steps_per_s"] / mjx_row["trainer_steps_per_s"]
-    brax_rate = row["brax_steps_per_s"]
-    row["trainer_over_brax"] = row["trainer_steps_per_s"] / brax_rate if brax_rate else None
+    if not memory:
+        add_ratios(row, native)
     return row
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, checked (``--iterations`` at least 1, Brax installed unless ``--no-brax``)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="halfcheetah", help="task name (envs.names())")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024, 4096])
@@ -370,8 +427,11 @@ def main() -> None:
         parser.error("--iterations must be >= 1")
     if not args.no_brax and importlib.util.find_spec("brax") is None:
         parser.error("Brax is not installed: pip install -e '.[bench]' (or pass --no-brax)")
+    return args
 
-    print(header(), flush=True)
+
+def measure_all(args: argparse.Namespace) -> list[Row]:
+    """Every row of the command line, printed (and written to ``--json``) as each env count is done."""
     rows = _ROWS
     for n in args.num_envs:
         for backend in args.backend:
@@ -392,6 +452,11 @@ def main() -> None:
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=2)
+    return rows
+
+
+def print_summary(args: argparse.Namespace, rows: list[Row]) -> None:
+    """Prints what the rows measure, their layouts and the table of all rows."""
     what = "device memory of one chunk (XLA's buffer assignment)" if args.memory else "env steps/s"
     print(f"\n{args.env}: {what}; peak MB is the process peak RSS so far (it only grows across rows)")
     layouts = {describe_layout(r["layout"], r["layout_settings"]): None for r in rows}  # in order, once each
@@ -399,6 +464,14 @@ def main() -> None:
     print(table(rows))
     if args.json:
         print(f"wrote {args.json}")
+
+
+def main() -> None:
+    """Measures every env count and backend of the command line and prints the table."""
+    args = parse_args()
+    print(header(), flush=True)
+    rows = measure_all(args)
+    print_summary(args, rows)
 
 
 if __name__ == "__main__":

@@ -123,32 +123,28 @@ def brax_stalls(task: envs.Env, per_device: int) -> str | None:
     return f"{per_device} envs per device in one vmap, above the task's max_vmap {limit}, stall XLA:CPU"
 
 
-def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) -> dict[str, Any]:
-    """Brax's PPO with ``cfg``'s hyperparameters; ``epochs`` timed epochs after a first (compiling) one."""
-    with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
-        from brax.training.agents.ppo import networks as brax_networks
-        from brax.training.agents.ppo import train as brax_ppo
-
-    install_device_put_shims(getattr(brax_ppo, "_PMAP_AXIS_NAME", "i"))  # the axis name of Brax's pmaps
-
-    steps_per_training_step = cfg.num_envs * cfg.unroll_length
-    steps_per_epoch = cfg.iterations_per_chunk * steps_per_training_step  # = cfg.steps_per_chunk
-    # (1 + epochs) epochs in all; Brax runs num_evals - 1 epochs when evaluations are off.
-    num_timesteps = (1 + epochs) * steps_per_epoch
-    marks: list[tuple[int, float, float]] = []  # (env steps, Brax's cumulative training walltime, CPU time)
-
-    def progress(step: int, metrics: dict[str, Any]) -> None:
-        marks.append((int(step), float(metrics["training/walltime"]), time.process_time()))
-
-    network_factory = functools.partial(
+def brax_network_factory(cfg: TrainConfig, brax_networks: Any) -> Any:
+    """Brax's PPO network factory with ``cfg``'s layer sizes, activation and std parameterisation."""
+    return functools.partial(
         brax_networks.make_ppo_networks,
         policy_hidden_layer_sizes=cfg.policy_hidden,
         value_hidden_layer_sizes=cfg.value_hidden,
         activation=ACTIVATIONS[cfg.activation],
         state_dependent_std=cfg.state_dependent_std,
     )
-    t0 = time.perf_counter()
-    brax_ppo.train(
+
+
+def brax_train_kwargs(
+    cfg: TrainConfig,
+    task: envs.Env,
+    n_devices: int,
+    epochs: int,
+    num_timesteps: int,
+    network_factory: Any,
+    progress: Any,
+) -> dict[str, Any]:
+    """The arguments of ``brax.training.agents.ppo.train.train`` for ``cfg``'s hyperparameters, evaluations off."""
+    return dict(
         environment=brax_env(task),
         num_timesteps=num_timesteps,
         max_devices_per_host=n_devices,
@@ -176,7 +172,12 @@ def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) 
         num_eval_envs=1,  # Brax still builds (and compiles a reset for) its evaluator
         progress_fn=progress,
     )
-    total_s = time.perf_counter() - t0
+
+
+def brax_rates(
+    marks: list[tuple[int, float, float]], epochs: int, num_timesteps: int, total_s: float
+) -> dict[str, Any]:
+    """The ``brax_*`` columns from Brax's progress marks (env steps, training walltime, CPU time) per epoch."""
     if len(marks) != epochs + 1 or marks[-1][0] != num_timesteps:
         raise RuntimeError(f"Brax reported {marks} (step, walltime, cpu); expected {epochs + 1} epochs")
     first_s = marks[0][1]
@@ -189,3 +190,28 @@ def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) 
         "brax_cpu_over_wall": (marks[-1][2] - marks[0][2]) / steady_s,
         "brax_total_s": total_s,
     }
+
+
+def measure_brax(cfg: TrainConfig, task: envs.Env, n_devices: int, epochs: int) -> dict[str, Any]:
+    """Brax's PPO with ``cfg``'s hyperparameters; ``epochs`` timed epochs after a first (compiling) one."""
+    with contextlib.redirect_stdout(io.StringIO()):  # MJX's "Failed to import warp" notice
+        from brax.training.agents.ppo import networks as brax_networks
+        from brax.training.agents.ppo import train as brax_ppo
+
+    install_device_put_shims(getattr(brax_ppo, "_PMAP_AXIS_NAME", "i"))  # the axis name of Brax's pmaps
+
+    steps_per_training_step = cfg.num_envs * cfg.unroll_length
+    steps_per_epoch = cfg.iterations_per_chunk * steps_per_training_step  # = cfg.steps_per_chunk
+    # (1 + epochs) epochs in all; Brax runs num_evals - 1 epochs when evaluations are off.
+    num_timesteps = (1 + epochs) * steps_per_epoch
+    marks: list[tuple[int, float, float]] = []  # (env steps, Brax's cumulative training walltime, CPU time)
+
+    def progress(step: int, metrics: dict[str, Any]) -> None:
+        marks.append((int(step), float(metrics["training/walltime"]), time.process_time()))
+
+    network_factory = brax_network_factory(cfg, brax_networks)
+    t0 = time.perf_counter()
+    # The arguments, the adapter (brax_env) among them, are built inside the timed span: brax_total_s counts them.
+    brax_ppo.train(**brax_train_kwargs(cfg, task, n_devices, epochs, num_timesteps, network_factory, progress))
+    total_s = time.perf_counter() - t0
+    return brax_rates(marks, epochs, num_timesteps, total_s)

@@ -55,16 +55,11 @@ def _overrides(pairs: list[str]) -> dict:
     return out
 
 
-def worker(args: argparse.Namespace) -> None:
-    import ppo_jax  # noqa: F401  (host devices from PPO_JAX_HOST_DEVICES)
-
-    # isort: split
+def _worker_config(args: argparse.Namespace):
+    """The worker's ``TrainConfig`` (the task's preset, ``--train`` applied), after joining the other processes."""
     import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from jax.sharding import NamedSharding, PartitionSpec
 
-    from ppo_jax.core.trainer import AXIS, make_train
+    import ppo_jax
 
     if args.processes > 1:
         jax.distributed.initialize(
@@ -84,7 +79,13 @@ def worker(args: argparse.Namespace) -> None:
         base.pmean_packed = jax.lax.pmean
     if args.lone:  # one device's share of the two-device run, alone
         cfg = cfg.replace(num_envs=cfg.num_envs // 2)
-    trainer = make_train(cfg)
+    return cfg
+
+
+def _time_chunks(trainer, chunks: int) -> tuple:
+    """``(state, compile_s, times)``: the chunk's compile time and the seconds of ``chunks`` warm calls."""
+    import jax
+
     state = trainer.place(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
     t0 = time.perf_counter()
     chunk = trainer.compile_chunk(state)
@@ -92,35 +93,53 @@ def worker(args: argparse.Namespace) -> None:
     state, _ = chunk(state)
     jax.block_until_ready(state)
     times = []
-    for _ in range(args.chunks):
+    for _ in range(chunks):
         t0 = time.perf_counter()
         state, metrics = chunk(state)
         jax.block_until_ready((state, metrics))
         times.append(time.perf_counter() - t0)
+    return state, compile_s, times
+
+
+def _seconds_per_reduce(trainer, width: int, reduces: int) -> float:
+    """Seconds per ``lax.pmean`` over the trainer's mesh of a ``float32[width]`` vector."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from ppo_jax.core.trainer import AXIS
 
     mesh = trainer.mesh
     n = len(trainer.devices)
+
+    def body(x):
+        return jax.lax.fori_loop(0, reduces, lambda i, v: jax.lax.pmean(v, AXIS) + 1.0, x)
+
+    fn = jax.jit(
+        jax.shard_map(body, mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(AXIS), check_vma=False),
+    )
+    x = jax.jit(lambda: jnp.zeros((n, width), jnp.float32), out_shardings=NamedSharding(mesh, PartitionSpec(AXIS)))()
+    jax.block_until_ready(fn(x))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(x))
+    return (time.perf_counter() - t0) / reduces
+
+
+def worker(args: argparse.Namespace) -> None:
+    """One process of a layout: times the chunk and the all-reduces, and prints process 0's ``RESULT`` line."""
+    import ppo_jax  # noqa: F401  (host devices from PPO_JAX_HOST_DEVICES)
+
+    # isort: split
+    import jax
+    import numpy as np
+
+    from ppo_jax.core.trainer import make_train
+
+    cfg = _worker_config(args)
+    trainer = make_train(cfg)
+    state, compile_s, times = _time_chunks(trainer, args.chunks)
+    n = len(trainer.devices)
     size = sum(int(np.size(x)) for x in jax.tree.leaves(state.params))
-
-    def reduces(width: int) -> float:
-        """Seconds per ``lax.pmean`` over the mesh of a ``float32[width]`` vector."""
-
-        def body(x):
-            return jax.lax.fori_loop(0, args.reduces, lambda i, v: jax.lax.pmean(v, AXIS) + 1.0, x)
-
-        fn = jax.jit(
-            jax.shard_map(
-                body, mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(AXIS), check_vma=False
-            ),
-        )
-        x = jax.jit(
-            lambda: jnp.zeros((n, width), jnp.float32), out_shardings=NamedSharding(mesh, PartitionSpec(AXIS))
-        )()
-        jax.block_until_ready(fn(x))
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        return (time.perf_counter() - t0) / args.reduces
-
     record = {
         "env": args.env,
         "processes": jax.process_count(),
@@ -129,8 +148,8 @@ def worker(args: argparse.Namespace) -> None:
         "compile_s": compile_s,
         "gradient_reduces_per_iteration": (cfg.num_minibatches or 1) * (cfg.update_epochs or 1),
         "param_count": size,
-        "reduce_params_s": reduces(size),
-        "reduce_scalar_s": reduces(1),
+        "reduce_params_s": _seconds_per_reduce(trainer, size, args.reduces),
+        "reduce_scalar_s": _seconds_per_reduce(trainer, 1, args.reduces),
         "batch": cfg.batch_size,
     }
     if jax.process_index() == 0:

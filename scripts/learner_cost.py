@@ -236,25 +236,24 @@ def child(flags: str, rounds: int) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--flags", nargs="*", default=[], help="XLA flag sets to rerun ours, bare and dots under")
     ap.add_argument("--json", default=None)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    return ap.parse_args()
 
-    if args.child:
-        best = timed_rounds({"ours": ours(None), "bare": bare(64), "dots": dots(64)}, args.rounds)
-        print(json.dumps({k: v * 1e6 for k, v in best.items()}))
-        return
 
+def measure_all(rounds: int) -> tuple[dict[str, tuple[callable, tuple, int]], dict[str, float], dict]:
+    """``(steps, per_step, result)``: the Adam-step candidates, their seconds per step, and every figure."""
     steps = {"ours": ours(None), "ours+kl_stop": ours(1e9), "bare": bare(64), "dots": dots(64)}
-    per_step = timed_rounds(steps, args.rounds)
+    per_step = timed_rounds(steps, rounds)
     sizes = {f"bare@{n}": bare(n, steps=max(8, 10240 // n)) for n in (64, 256, 1024, 4096)}
-    per_sample = {k: v / int(k.split("@")[1]) for k, v in timed_rounds(sizes, max(3, args.rounds // 2)).items()}
-    per_env_step = timed_rounds({"chunk": chunk()}, max(3, args.rounds // 2))["chunk"]
+    per_sample = {k: v / int(k.split("@")[1]) for k, v in timed_rounds(sizes, max(3, rounds // 2)).items()}
+    per_env_step = timed_rounds({"chunk": chunk()}, max(3, rounds // 2))["chunk"]
 
     fps = flops_per_sample()
     result = {
@@ -265,7 +264,13 @@ def main() -> None:
         "chunk_env_steps_per_s": 1.0 / per_env_step,
         "update_share_of_chunk": per_step["ours"] * STEPS / (per_env_step * BATCH),
     }
-    print(f"one 64-sample Adam step, {args.rounds} rounds, best of each ({result['machine']}):")
+    return steps, per_step, result
+
+
+def print_result(result: dict, per_step: dict[str, float], rounds: int) -> None:
+    """Prints the per-step, per-sample and chunk figures of :func:`measure_all`."""
+    fps = flops_per_sample()
+    print(f"one 64-sample Adam step, {rounds} rounds, best of each ({result['machine']}):")
     for k, v in result["us_per_adam_step_64"].items():
         print(f"  {k:14s} {v:7.0f} us   {fps * 64 / (v * 1e-6) / 1e9:6.1f} GFLOP/s")
     print("plain loss + Adam at larger minibatches:")
@@ -277,24 +282,45 @@ def main() -> None:
         f"the update alone would allow {BATCH / (per_step['ours'] * STEPS):.0f}, the dots alone "
         f"{BATCH / (per_step['dots'] * STEPS):.0f}"
     )
+
+
+def profile_steps(result: dict, steps: dict[str, tuple[callable, tuple, int]]) -> None:
+    """Profiles ``ours`` and ``ours+kl_stop``, prints their time by kind of op and adds it to ``result``."""
+    if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):
+        print("(--profile: per-op events need XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true)")
+    result["profile_us_per_step"] = {}
+    for name in ("ours", "ours+kl_stop"):
+        fn, fargs, n = steps[name]
+        result["profile_us_per_step"][name] = kinds = profile(fn, fargs, n)
+        print(f"{name}, per Adam step by kind of op (thread time, profiler on):")
+        for k, v in kinds.items():
+            print(f"  {k:34s} {v:7.1f} us")
+
+
+def rerun_under_flags(result: dict, flag_sets: list[str], rounds: int) -> None:
+    """Reruns ``ours``, ``bare`` and ``dots`` in a child per flag set (none first), prints and adds them to ``result``."""
+    result["flags"] = {}
+    print("under XLA flags (a child process each; us per 64-sample step):")
+    for flags in ["", *flag_sets]:
+        result["flags"][flags or "(none)"] = r = child(flags, rounds)
+        print(f"  {flags or '(none)':55s} " + "  ".join(f"{k} {v:.0f}" if k != "error" else v for k, v in r.items()))
+
+
+def main() -> None:
+    """Times the candidates (in a ``--child``: only ours, bare and dots) and prints (and writes) the figures."""
+    args = parse_args()
+
+    if args.child:
+        best = timed_rounds({"ours": ours(None), "bare": bare(64), "dots": dots(64)}, args.rounds)
+        print(json.dumps({k: v * 1e6 for k, v in best.items()}))
+        return
+
+    steps, per_step, result = measure_all(args.rounds)
+    print_result(result, per_step, args.rounds)
     if args.profile:
-        if "xla_cpu_enable_xprof_traceme" not in os.environ.get("XLA_FLAGS", ""):
-            print("(--profile: per-op events need XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true)")
-        result["profile_us_per_step"] = {}
-        for name in ("ours", "ours+kl_stop"):
-            fn, fargs, n = steps[name]
-            result["profile_us_per_step"][name] = kinds = profile(fn, fargs, n)
-            print(f"{name}, per Adam step by kind of op (thread time, profiler on):")
-            for k, v in kinds.items():
-                print(f"  {k:34s} {v:7.1f} us")
+        profile_steps(result, steps)
     if args.flags:
-        result["flags"] = {}
-        print("under XLA flags (a child process each; us per 64-sample step):")
-        for flags in ["", *args.flags]:
-            result["flags"][flags or "(none)"] = r = child(flags, args.rounds)
-            print(
-                f"  {flags or '(none)':55s} " + "  ".join(f"{k} {v:.0f}" if k != "error" else v for k, v in r.items())
-            )
+        rerun_under_flags(result, args.flags, args.rounds)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
