@@ -35,13 +35,23 @@ def write_configs(out: Path) -> None:
 def write_runs(out: Path) -> None:
     quiet = dict(progress=False, output_dir=str(out / "runs"))
     for algo in ("ppo", "a2c", "trpo"):
-        cfg = presets.preset("pointmass", algo, total_timesteps=60_000, eval_every=1, run_name=f"pointmass_{algo}", **quiet)
+        cfg = presets.preset(
+            "pointmass", algo, total_timesteps=60_000, eval_every=1, run_name=f"pointmass_{algo}", **quiet
+        )
         ppo_jax.train(cfg)
     cfg = presets.preset(
-        "halfcheetah", backend="native", iterations_per_chunk=1, eval_every=1, num_eval_envs=4, run_name="cheetah", **quiet
+        "halfcheetah",
+        backend="native",
+        iterations_per_chunk=1,
+        eval_every=1,
+        num_eval_envs=4,
+        run_name="cheetah",
+        **quiet,
     )
     ppo_jax.train(cfg.replace(total_timesteps=2 * cfg.batch_size))
-    base = presets.preset("pointmass", total_timesteps=40_000, eval_every=1, progress=False, output_dir=str(out / "sweeps"))
+    base = presets.preset(
+        "pointmass", total_timesteps=40_000, eval_every=1, progress=False, output_dir=str(out / "sweeps")
+    )
     ppo_jax.sweep(base, seeds=2, values={"learning_rate": [1e-3, 3e-3]}, name="sweep", log=lambda _: None)
 
 
