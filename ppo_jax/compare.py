@@ -191,11 +191,10 @@ class _Progress:
             self.done_time += seconds
 
 
-def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry]:
-    """Runs (or continues) the experiment; returns its entries and writes its files."""
+def _checked_tasks(args: CompareArgs) -> list[str]:
+    """The experiment's tasks by name; refuses tasks without a Gymnasium twin, unknown algorithms
+    and counts below one."""
     import envs
-    from ppo_jax.host.sweep import SWEEP_FILE
-    from ppo_jax.sweep import sweep
 
     tasks = [envs.canonical(t) for t in args.tasks]  # names or Gymnasium ids; unknown ones are refused
     unscored = [t for t in tasks if t not in envs.GYMNASIUM_IDS]
@@ -209,10 +208,13 @@ def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry
         raise ValueError(f"algos {bad_algos} are unknown; choose from {', '.join(ALGOS)}")
     if args.seeds < 1 or args.episodes < 1:
         raise ValueError(f"--seeds {args.seeds} and --episodes {args.episodes} must be >= 1")
-    out = Path(args.output_dir or f"experiments/compare_{args.settings}")
-    out.mkdir(parents=True, exist_ok=True)
-    episodes = 2 if args.quick else args.episodes
+    return tasks
 
+
+def _experiment_configs(
+    args: CompareArgs, tasks: Sequence[str], out: Path
+) -> dict[tuple[str, str], ppo_jax.TrainConfig]:
+    """Each (task, algorithm)'s config in the experiment's settings."""
     configs = {}
     for task in tasks:
         for algo in args.algos:
@@ -223,6 +225,19 @@ def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry
             if args.quick:
                 cfg = cfg.replace(**quick(cfg))
             configs[task, algo] = cfg
+    return configs
+
+
+def compare(args: CompareArgs, log: Callable[[str], None] = print) -> list[Entry]:
+    """Runs (or continues) the experiment; returns its entries and writes its files."""
+    from ppo_jax.host.sweep import SWEEP_FILE
+    from ppo_jax.sweep import sweep
+
+    tasks = _checked_tasks(args)
+    out = Path(args.output_dir or f"experiments/compare_{args.settings}")
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = 2 if args.quick else args.episodes
+    configs = _experiment_configs(args, tasks, out)
     plan = [(t, a, c.num_iterations * c.batch_size * args.seeds) for (t, a), c in configs.items()]
     progress = _Progress(plan, log)
     entries: list[Entry] = []

@@ -67,7 +67,7 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     # RL Zoo's HalfCheetah settings (rewards normalised, gamma 0.98, lambda 0.92, clip 0.1, a
     # narrow initial policy, 256x256 ReLU) on a wider layout: 64 envs x 64 steps per update and
     # 10 epochs of 1024-sample minibatches at lr 3e-4, 40 Adam steps per 4096 env steps where
-    # RL Zoo's 8 x 64 makes 1280 of 64 samples. Twice the env steps to 5819, each 3-4x cheaper
+    # RL Zoo's 8 x 64 makes 1280 of 64 samples: fewer, cheaper updates per env step
     # (docs/RESULTS.md, "Layouts with fewer updates per sample").
     "halfcheetah": dict(
         total_timesteps=2_000_000,
@@ -93,7 +93,7 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     ),
     # SB3's PPO defaults (2048-step rollouts as 8 envs x 256, 10 epochs of 64-sample
     # minibatches), trained 3M steps with the learning rate annealed (without, the final
-    # policy swings: seeds scored 2806, 1415, 2091 against 2008, 2810, 3583 with it).
+    # policy swings; docs/RESULTS.md).
     "hopper": dict(
         total_timesteps=3_000_000,
         num_envs=8,
@@ -146,9 +146,8 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
 
 # A2C and TRPO: Stable-Baselines3's settings (the algorithms' defaults, 64x64 networks)
 # on a vectorised batch: A2C's 5 steps per env on 8 envs (one update per 40 env steps,
-# SB3 one per 5), TRPO's 2048-step rollout as 8 envs x 256 steps (64 x 32 runs twice as
-# fast but scored 1848 against 2459 on Hopper and 4000 against 4300 on HalfCheetah, 3 seeds:
-# GAE over short segments leans on the value function's bootstrap), its value function
+# SB3 one per 5), TRPO's 2048-step rollout as 8 envs x 256 steps (shorter segments lean
+# GAE on the value function's bootstrap and learn less; docs/RESULTS.md), its value function
 # fitted in minibatches of 128; 1M env steps, the budget of the published tables.
 _SB3_BUDGET = dict(total_timesteps=1_000_000, eval_every=10, num_eval_envs=16)
 _A2C = dict(num_envs=8, unroll_length=5, iterations_per_chunk=250, **_SB3_BUDGET)

@@ -32,7 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("algos", ("ppo_jax.algos",)),
     ("config", ("ppo_jax.config",)),
     ("presets", ("ppo_jax.presets",)),
-    ("trainer", ("ppo_jax.core.trainer",)),
+    ("trainer", ("ppo_jax.core.trainer", "ppo_jax.core.program")),
     ("host", ("ppo_jax.host",)),
     ("tools", ("ppo_jax.tools",)),
     ("commands", (API,)),
@@ -44,10 +44,9 @@ COMMANDS = len(LAYERS) - 1
 #: ``__init__`` run) before any module inside it anyway.
 API_CONSTANTS = frozenset({"__version__"})
 
-#: Lines a module may have (data tables and tests excepted).
+#: Lines a module may have, and a function (tests excepted).
 MAX_LINES = 450
-#: Modules that are mostly a data table, and why.
-TABLES = {"ppo_jax/config.py": "the field table: every flag of ppo_jax.train, documented where it is declared"}
+MAX_FUNCTION_LINES = 60
 
 
 def _modules() -> dict[str, Path]:
@@ -250,12 +249,20 @@ def through_the_api(graph: dict[str, list[tuple[str, str | None, int]]]) -> list
 
 
 def long_modules(sources: dict[str, str]) -> list[str]:
-    """Each of ``{path: source}`` over :data:`MAX_LINES` lines, :data:`TABLES` excepted."""
-    return [
-        f"{p}: {n} lines"
-        for p, text in sources.items()
-        if (n := len(text.splitlines())) > MAX_LINES and p not in TABLES
-    ]
+    """Each of ``{path: source}`` over :data:`MAX_LINES` lines."""
+    return [f"{p}: {n} lines" for p, text in sources.items() if (n := len(text.splitlines())) > MAX_LINES]
+
+
+def long_functions(sources: dict[str, str]) -> list[str]:
+    """Each function of ``{path: source}`` over :data:`MAX_FUNCTION_LINES` lines (its ``def``
+    to its last line, docstring included)."""
+    out = []
+    for p, text in sources.items():
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if (n := node.end_lineno - node.lineno + 1) > MAX_FUNCTION_LINES:
+                    out.append(f"{p}:{node.lineno} {node.name}: {n} lines")
+    return out
 
 
 def _with(graph: dict[str, list], name: str, source: str) -> dict[str, list]:
@@ -374,17 +381,27 @@ def test_a_name_taken_through_the_public_api_is_found():
     assert not through_the_api({"ppo_jax.train": imports("ppo_jax.train", "from ppo_jax import TrainConfig\n")})
 
 
-def test_no_module_is_longer_than_the_limit():
-    paths = [*MODULES.values(), *sorted((ROOT / "scripts").glob("*.py"))]
-    long = long_modules({str(p.relative_to(ROOT)): p.read_text() for p in paths})
+def _sources() -> dict[str, str]:
+    """Every module of the packages, the scripts and the examples."""
+    paths = [*MODULES.values(), *sorted((ROOT / "scripts").glob("*.py")), *sorted((ROOT / "examples").glob("*.py"))]
+    return {str(p.relative_to(ROOT)): p.read_text() for p in paths}
+
+
+def test_no_module_or_function_is_longer_than_the_limit():
+    sources = _sources()
+    long = long_modules(sources) + long_functions(sources)
     assert not long, "\n".join(long)
 
 
-def test_a_module_over_the_limit_is_found():
+def test_a_module_or_a_function_over_the_limit_is_found():
     at, over = "x = 1\n" * MAX_LINES, "x = 1\n" * (MAX_LINES + 1)
     assert long_modules({"ppo_jax/host/fake.py": over}) == [f"ppo_jax/host/fake.py: {MAX_LINES + 1} lines"]
     assert not long_modules({"ppo_jax/host/fake.py": at})
-    assert not long_modules({next(iter(TABLES)): over})  # the table's exception, and only it
+    body = lambda n: "def f():\n" + "    x = 1\n" * (n - 1)  # noqa: E731  (a function of n lines)
+    assert long_functions({"fake.py": body(MAX_FUNCTION_LINES + 1)}) == [f"fake.py:1 f: {MAX_FUNCTION_LINES + 1} lines"]
+    assert not long_functions({"fake.py": body(MAX_FUNCTION_LINES)})
+    nested = "class A:\n    " + body(MAX_FUNCTION_LINES + 1).replace("\n", "\n    ")
+    assert long_functions({"fake.py": nested}) == [f"fake.py:2 f: {MAX_FUNCTION_LINES + 1} lines"]
 
 
 #: The most characters the two docs a newcomer reads first may hold: the README (what the

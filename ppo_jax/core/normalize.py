@@ -45,35 +45,17 @@ MOVED_FRACTION = 0.5
 
 
 def update(stats: RunningStats, batch: jax.Array, axis_name: str | None = None) -> RunningStats:
-    """Merges a batch ``[..., D]`` into ``stats`` (exact, order independent up to rounding).
+    """Merges a batch ``[..., D]`` into ``stats`` (exact, order independent up to rounding),
+    leaving out the rows that would poison them; a batch with none left changes nothing.
 
-    Rows (observations) that would poison the statistics are left out; a batch with none
-    left changes nothing. A row is left out when
-
-    - an entry is non-finite or beyond ``envs.base.MAXVAL`` (MuJoCo's ``mjMAXVAL``, 1e10)
-      in magnitude: a blown-up environment. Every admitted entry is then at most 1e10, so
-      no square below can overflow float32 (``(x - mean)^2 <= 4e20``; float32's max is 3.4e38);
-    - or, once ``stats`` holds :data:`MIN_COUNT` (100) rows, an entry lies more than
-      :data:`OUTLIER_FACTOR` (1e3) times ``max(std, |mean|, 1)`` of its dimension from the
-      running mean: e.g. a finite 1e9 spike in a dimension of order 1. The bound uses the
-      statistics before the batch, the same on every device. It leaves ordinary data
-      alone: by Chebyshev's inequality at most a 1e-6 share of the rows of *any*
-      distribution lies 1e3 standard deviations from its mean (of Gaussian or realistically
-      heavy-tailed data, none), while one row that far out would raise the variance by up
-      to ``1e6 scale^2 / count``. ``|mean|`` makes the bound relative for dimensions far
-      from zero, 1 keeps a constant dimension (std 0) from a bound of zero width.
-
-    The bound cannot freeze the statistics when a dimension's scale really moves (a policy
-    learning to run fast): in a dimension where more than :data:`MOVED_FRACTION` (half) of a
-    batch's rows lie beyond it, an outlier is not what a majority of rows shows, so the bound
-    is lifted there for that batch. A scale that grows by less than 1e3 per batch never
-    meets the bound at all.
-
-    When no row is left out, the arithmetic is exactly that of merging the whole batch.
-    Which rows are admitted depends on the statistics before each batch; the merge of the
-    admitted ones is exact. With ``axis_name`` (inside ``shard_map``), the batch is the
-    union of every device's ``batch`` along that mesh axis (which dimensions moved is
-    decided over that union), and every device gets the same result.
+    A row is left out when an entry is non-finite or beyond ``envs.base.MAXVAL`` (a blown-up
+    environment; every admitted square then fits float32), or, once ``stats`` holds
+    :data:`MIN_COUNT` rows, when an entry lies more than :data:`OUTLIER_FACTOR` times
+    ``max(std, |mean|, 1)`` from its dimension's running mean (by Chebyshev at most a 1e-6
+    share of any distribution lies that far out). Where most of a batch's rows lie beyond that
+    bound (:data:`MOVED_FRACTION`) the dimension's scale moved, and the bound is lifted there
+    for the batch. With ``axis_name`` (inside ``shard_map``) the batch is the union of every
+    device's along that axis, and every device gets the same result.
     """
     x = batch.reshape(-1, batch.shape[-1]).astype(jnp.float32)
     total_of = (lambda v: jax.lax.psum(v, axis_name)) if axis_name is not None else (lambda v: v)  # noqa: E731

@@ -362,21 +362,7 @@ class Checkpointer:
         positional = fmt is None and all(_POSITIONAL.fullmatch(k) for k in saved)
         keys = self._positional_keys(where, leaves, saved) if positional else names
         wanted = {key: (name, leaf) for key, name, leaf in zip(keys, names, leaves, strict=True) if np.size(leaf) > 0}
-        extra = sorted(set(saved) - set(wanted))
-        wrong = [
-            f"{wanted[k][0]} is {_spec(*saved[k])} there and {_spec(np.shape(wanted[k][1]), wanted[k][1].dtype)} here"
-            for k in wanted
-            if k in saved and saved[k] != (tuple(np.shape(wanted[k][1])), np.dtype(wanted[k][1].dtype))
-        ]
-        if wrong or extra:
-            detail = "; ".join(wrong[:4]) + (f" (and {len(wrong) - 4} more)" if len(wrong) > 4 else "")
-            if extra:
-                detail += ("; " if detail else "") + f"it has leaves this train state lacks: {_names(extra)}"
-            raise CheckpointMismatch(
-                f"checkpoint {where} does not match this configuration: {detail}. It was made with other "
-                "sizes, another task or algorithm, or by a ppo_jax version whose train state differs; "
-                "continue it with the settings and the version that wrote it, or start a new run"
-            )
+        _check_fits(where, saved, wanted)
         missing = [k for k in wanted if k not in saved]
         filled = self._fill(where, template, fill, [wanted[k][0] for k in missing]) if missing else {}
         abstract = {
@@ -434,3 +420,23 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _check_fits(where: Path, saved: dict[str, Any], wanted: dict[str, Any]) -> None:
+    """Refuses a checkpoint whose leaves (``saved``: key -> (shape, dtype)) do not fit the train
+    state's (``wanted``: key -> (name, leaf)), naming the first that differ."""
+    extra = sorted(set(saved) - set(wanted))
+    wrong = [
+        f"{wanted[k][0]} is {_spec(*saved[k])} there and {_spec(np.shape(wanted[k][1]), wanted[k][1].dtype)} here"
+        for k in wanted
+        if k in saved and saved[k] != (tuple(np.shape(wanted[k][1])), np.dtype(wanted[k][1].dtype))
+    ]
+    if wrong or extra:
+        detail = "; ".join(wrong[:4]) + (f" (and {len(wrong) - 4} more)" if len(wrong) > 4 else "")
+        if extra:
+            detail += ("; " if detail else "") + f"it has leaves this train state lacks: {_names(extra)}"
+        raise CheckpointMismatch(
+            f"checkpoint {where} does not match this configuration: {detail}. It was made with other "
+            "sizes, another task or algorithm, or by a ppo_jax version whose train state differs; "
+            "continue it with the settings and the version that wrote it, or start a new run"
+        )

@@ -68,24 +68,7 @@ def initialize(cfg: TrainConfig) -> None:
     if cfg.num_processes == 1 and cfg.coordinator_address is None:
         return  # one process, said so: no cluster detection either
     if not given:
-        # jax.distributed.initialize() detects SLURM, Open MPI and Kubernetes launches and
-        # raises ValueError when there is none; RuntimeError means JAX already runs in this
-        # process (a notebook), which a cluster launch does not do before training.
-        try:
-            with _watchdog(None, cfg.distributed_timeout, None), warnings.catch_warnings():
-                # A Kubernetes pod without the kubernetes package warns; one process it is.
-                warnings.filterwarnings("ignore", message=".*Kubernetes environment detected.*")
-                jax.distributed.initialize(
-                    initialization_timeout=_runtime_timeout(cfg), heartbeat_timeout_seconds=_heartbeat(cfg)
-                )
-        except (ValueError, RuntimeError):
-            return
-        except Exception as err:  # a launcher was detected, but asking it failed
-            raise ValueError(
-                f"jax.distributed's detection of a cluster launcher failed ({type(err).__name__}: {err}); "
-                "pass --num-processes 1 to train in one process, or give --coordinator-address, "
-                "--num-processes and --process-id"
-            ) from err
+        _detect_launcher(cfg)
         return
     try:
         with _watchdog(cfg.coordinator_address, cfg.distributed_timeout, cfg.process_id):
@@ -110,6 +93,28 @@ def initialize(cfg: TrainConfig) -> None:
         raise ValueError(
             f"cannot start jax.distributed ({err}); in Python, call ppo_jax.train with the launch settings "
             "before any other JAX computation, or use the command line"
+        ) from err
+
+
+def _detect_launcher(cfg: TrainConfig) -> None:
+    """``jax.distributed.initialize()`` from a cluster launcher's settings, if one launched us."""
+    # jax.distributed.initialize() detects SLURM, Open MPI and Kubernetes launches and
+    # raises ValueError when there is none; RuntimeError means JAX already runs in this
+    # process (a notebook), which a cluster launch does not do before training.
+    try:
+        with _watchdog(None, cfg.distributed_timeout, None), warnings.catch_warnings():
+            # A Kubernetes pod without the kubernetes package warns; one process it is.
+            warnings.filterwarnings("ignore", message=".*Kubernetes environment detected.*")
+            jax.distributed.initialize(
+                initialization_timeout=_runtime_timeout(cfg), heartbeat_timeout_seconds=_heartbeat(cfg)
+            )
+    except (ValueError, RuntimeError):
+        return
+    except Exception as err:  # a launcher was detected, but asking it failed
+        raise ValueError(
+            f"jax.distributed's detection of a cluster launcher failed ({type(err).__name__}: {err}); "
+            "pass --num-processes 1 to train in one process, or give --coordinator-address, "
+            "--num-processes and --process-id"
         ) from err
 
 

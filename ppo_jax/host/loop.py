@@ -171,16 +171,16 @@ class _Records:
     def live(self) -> list[int]:
         return [i for i in range(self.k) if not self.diverged[i]]
 
-    def first_evaluation(self, ev: list[dict[str, float]], chunks: int) -> None:
+    def first_evaluation(self, evaluation: list[dict[str, float]], chunks: int) -> None:
         """The evaluation before the first chunk (a row of its own on a fresh start), and the bar."""
-        self.evals.append(ev)
-        mean = _mean([ev[i]["eval/return"] for i in self.live()])
+        self.evals.append(evaluation)
+        mean = _mean([evaluation[i]["eval/return"] for i in self.live()])
         self.log(
             f"evaluation at {self.start * self.cfg.batch_size:,} env steps: return {mean:.2f}"
             + (f" (mean of {self.k} runs)" if self.k > 1 else "")
         )
         if not self.start:
-            for h, e in zip(self.histories, ev, strict=True):
+            for h, e in zip(self.histories, evaluation, strict=True):
                 h.record({"iteration": 0, "env_steps": 0, "wall_s": 0.0, **e})
         desc = self.cfg.env + (f" x{self.k}" if self.k > 1 else "")
         self.bar = progress_bar(self.cfg, chunks, desc) if self.primary else None
@@ -202,13 +202,13 @@ class _Records:
                     write_atomic(run_dir / DIVERGED, problem + "\n")
 
     def record(
-        self, metrics: list[Metrics], first_iteration: int, wall: float, ev: list[dict[str, float]] | None
+        self, metrics: list[Metrics], first_iteration: int, wall: float, evaluation: list[dict[str, float]] | None
     ) -> None:
         """The chunk's rows of every live run (the evaluation, if any, on the last)."""
-        if ev is not None:
-            self.evals.append(ev)
+        if evaluation is not None:
+            self.evals.append(evaluation)
         for i in self.live():
-            for row in chunk_rows(metrics[i], first_iteration, self.cfg, wall, ev[i] if ev else {}):
+            for row in chunk_rows(metrics[i], first_iteration, self.cfg, wall, evaluation[i] if evaluation else {}):
                 self.histories[i].record(row)
             finished = np.asarray(metrics[i]["episode/count"]) > 0
             if finished.any():

@@ -138,16 +138,7 @@ def train_sweep(
             "a sweep runs in one process (its runs share one program there); drop --coordinator-address, "
             "--num-processes and --process-id, or train one run on several processes with ppo_jax.train"
         )
-    if resume is not None:
-        sweep_dir: Path | None = Path(resume)
-        spec = read_spec(sweep_dir)
-        base = TrainConfig.from_json(json.dumps(spec["base"]))
-        base = base.replace(total_timesteps=cfg.total_timesteps, progress=cfg.progress)
-        seeds, values = spec["seeds"], spec["values"]
-    else:
-        base = resolve_backend(cfg, log)
-        seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else list(seeds)
-        sweep_dir = _new_sweep_dir(base, name) if base.output_dir is not None else None
+    base, seeds, values, sweep_dir = _sweep_of(cfg, seeds, values, name, resume, log)
     configs = plan(base, seeds, values)
     swept = list(values or {})
     names = [run_name(c, swept) for c in configs]
@@ -161,7 +152,7 @@ def train_sweep(
     if resuming:
         resuming = _check_resumable(runs, restart)
 
-    def after_chunk(iteration: int, metrics: Any, ev: Any) -> None:
+    def after_chunk(iteration: int, metrics: Any, evaluation: Any) -> None:
         if progress_fn is not None:
             progress_fn(iteration * base.batch_size, base.num_iterations * base.batch_size)
 
@@ -180,6 +171,21 @@ def train_sweep(
         for n, c, r, bad in zip(names, configs, outcome.results, outcome.diverged, strict=True)
     ]
     return SweepResult(configs, outcome.results, summaries, sweep_dir, outcome.wall_s)
+
+
+def _sweep_of(
+    cfg: TrainConfig, seeds: Any, values: Any, name: str | None, resume: str | Path | None, log: Any
+) -> tuple[TrainConfig, list[int], Any, Path | None]:
+    """``(base config, seeds, swept values, sweep directory)``: a resumed sweep's from its
+    ``sweep.json`` (with ``cfg``'s budget), or a new one's."""
+    if resume is not None:
+        spec = read_spec(Path(resume))
+        base = TrainConfig.from_json(json.dumps(spec["base"]))
+        base = base.replace(total_timesteps=cfg.total_timesteps, progress=cfg.progress)
+        return base, spec["seeds"], spec["values"], Path(resume)
+    base = resolve_backend(cfg, log)
+    seeds = list(range(cfg.seed, cfg.seed + seeds)) if isinstance(seeds, int) else list(seeds)
+    return base, seeds, values, _new_sweep_dir(base, name) if base.output_dir is not None else None
 
 
 def read_spec(sweep_dir: Path) -> dict[str, Any]:

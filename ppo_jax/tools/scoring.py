@@ -110,6 +110,29 @@ def play_gymnasium(
     return np.array(returns), np.array(lengths)
 
 
+def _load_for(run: str | Path, backend: str, trust_task: bool) -> Any:
+    """The run directory's latest checkpoint; a task without a Gymnasium twin is refused before
+    it is loaded for ``backend="gymnasium"`` (a task's file unimported)."""
+    import envs
+    from ppo_jax.config import TrainConfig
+    from ppo_jax.host.result import load
+
+    if not (Path(run) / "config.json").is_file():
+        raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
+    saved = TrainConfig.load(Path(run) / "config.json")  # imports nothing, trusted or not
+    if backend == "gymnasium" and saved.env not in envs.GYMNASIUM_IDS:
+        hint = (
+            "; its file or module is imported only with --trust-task (or --env the same path)"
+            if envs.is_path(saved.env) and not trust_task
+            else ""
+        )
+        raise ValueError(
+            f"task {saved.env!r} has no Gymnasium counterpart to score in; score it with --backend mjx or "
+            f"--backend native (our task on that physics){hint}"
+        )
+    return load(run, trust_task=trust_task, metrics=False)
+
+
 def evaluate(
     run: str | Path | Any, episodes: int = 10, backend: Scorer = "gymnasium", seed: int = 0, *, trust_task: bool = False
 ) -> Score:
@@ -124,9 +147,7 @@ def evaluate(
     import jax
 
     import envs
-    from ppo_jax.config import TrainConfig
     from ppo_jax.core.evaluator import make_evaluator
-    from ppo_jax.host.result import load
 
     if backend not in ("gymnasium", *envs.BACKENDS):
         raise ValueError(
@@ -135,21 +156,7 @@ def evaluate(
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1, e.g. 10")
     if isinstance(run, (str, Path)):
-        if not (Path(run) / "config.json").is_file():
-            raise FileNotFoundError(f"{run} is not a run directory (config.json is missing)")
-        saved = TrainConfig.load(Path(run) / "config.json")  # imports nothing, trusted or not
-        if backend == "gymnasium" and saved.env not in envs.GYMNASIUM_IDS:
-            # A task without a Gymnasium twin is refused before it is loaded (a task's file unimported).
-            hint = (
-                "; its file or module is imported only with --trust-task (or --env the same path)"
-                if envs.is_path(saved.env) and not trust_task
-                else ""
-            )
-            raise ValueError(
-                f"task {saved.env!r} has no Gymnasium counterpart to score in; score it with --backend mjx or "
-                f"--backend native (our task on that physics){hint}"
-            )
-        run = load(run, trust_task=trust_task, metrics=False)
+        run = _load_for(run, backend, trust_task)
     result = run
     cfg = result.config
     if backend == "gymnasium":
