@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ppo_jax.core.networks import Networks
-from ppo_jax.core.normalize import RunningStats, network_input
+from ppo_jax.core.normalize import RunningStats
 
 Params = dict[str, Any]  # {"policy": ..., "value": ...}
 
@@ -146,16 +146,12 @@ class Context:
         """
         return pmean_packed(tree, self.axis) if self.axis else tree
 
-    def network_input(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        """``obs`` as the networks see it (normalised, with ``normalize_observations``)."""
-        return network_input(self.cfg.normalize_observations, stats, obs)
-
     def policy(self, policy_params: Any, stats: RunningStats, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         """``(mean, log_std)`` of the Gaussian over raw actions."""
-        return self.networks.policy.apply(policy_params, self.network_input(stats, obs))
+        return self.networks.gaussian(policy_params, stats, obs)
 
     def value(self, value_params: Any, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        return self.networks.value.apply(value_params, self.network_input(stats, obs))
+        return self.networks.value_of(value_params, stats, obs)
 
     @property
     def local_batch(self) -> int:
