@@ -18,6 +18,9 @@ depends on the algorithm are ``None`` in the class and take the algorithm's
 default when the config is built (each algorithm's ``SETTINGS``); a setting
 that only another algorithm reads must stay unset.
 
+Building a config imports no task: :func:`check_task` finds the task's class and checks
+``env_kwargs`` against it, as the commands and ``ppo_jax.train`` do before anything compiles.
+
 Per-(algorithm, task) presets live in :mod:`ppo_jax.presets`.
 """
 
@@ -269,8 +272,8 @@ class TrainConfig:
         """The config saved as ``text`` (a run's config.json, a sweep's base). A task named by its
         path (``dir/file.py:Class``) is not imported: a saved config does not trust its task
         (``envs.distrust``) unless ``trust_task``, or unless this process trusted that path
-        already (``envs.trust``, ``--env PATH``); the checks that need the task's class wait
-        until it is built."""
+        already (``envs.trust``, ``--env PATH``); nothing imports it (:func:`check_task`,
+        ``envs.make``) until then."""
         import envs
 
         data = json.loads(text)
@@ -489,15 +492,6 @@ def _validate(c: TrainConfig) -> None:
     except ValueError as err:
         raise ValueError(f"env={c.env!r}: {err}") from None
     envs.check_backend(c.backend)
-    if envs.is_trusted(c.env):  # a task read from a file is checked when it is built, once trusted
-        try:
-            envs.get_class(c.env)  # a path's file or module is found and imported here
-        except ValueError as err:
-            raise ValueError(f"env={c.env!r}: {err}") from None
-        try:
-            envs.check_options(c.env, c.env_kwargs)
-        except ValueError as err:
-            raise ValueError(f"env_kwargs {c.env_kwargs}: {err}") from None
     need(
         c.backend != "mjx" or c.env_kwargs.get("threads") is None,
         "env_kwargs threads is an option of the native backend; use --backend native (or auto on a CPU) or drop it",
@@ -507,6 +501,25 @@ def _validate(c: TrainConfig) -> None:
         f"num_devices={c.num_devices} with backend='native': the native backend steps every env from one "
         "device with a threaded mujoco.batch (which uses every core); drop --num-devices or use 1",
     )
+
+
+def check_task(c: TrainConfig) -> TrainConfig:
+    """``c``, once its task's class is found (imported: a task's file or module, MuJoCo) and takes
+    ``c.env_kwargs``; raises ``ValueError`` otherwise. The commands and ``ppo_jax.train`` call it
+    before anything compiles; an untrusted task path is left to ``envs.make``, which refuses it."""
+    import envs
+
+    if not envs.is_trusted(c.env):
+        return c
+    try:
+        envs.get_class(c.env)
+    except ValueError as err:
+        raise ValueError(f"env={c.env!r}: {err}") from None
+    try:
+        envs.check_options(c.env, c.env_kwargs)
+    except ValueError as err:
+        raise ValueError(f"env_kwargs {c.env_kwargs}: {err}") from None
+    return c
 
 
 def _validate_launch(c: TrainConfig) -> None:

@@ -47,7 +47,7 @@ from typing import Any
 
 import ppo_jax  # noqa: F401  (sets the XLA:CPU thread default before jax starts)
 from ppo_jax.cli import flag_value, make_callable
-from ppo_jax.config import TRACED_FIELDS, TrainConfig
+from ppo_jax.config import TRACED_FIELDS, TrainConfig, check_task
 from ppo_jax.host.files import write_atomic
 from ppo_jax.host.sweep import SweepResult, plan, read_spec, train_sweep
 from ppo_jax.tools import plot
@@ -68,6 +68,7 @@ def sweep(
 ) -> SweepResult:
     """:func:`ppo_jax.host.sweep.train_sweep` (the K runs as one program), then the sweep
     directory's ``summary.md``, ``summary.csv``, ``summary.json`` and ``curves.png``."""
+    check_task(cfg)  # the task's class and its options, before the sweep directory is made
     result = train_sweep(
         cfg, seeds, values, name=name, resume=resume, restart=restart, progress_fn=progress_fn, log=log
     )
@@ -202,7 +203,7 @@ def _resumed_base(sweep_dir: Path, rest: Sequence[str]) -> TrainConfig:
             )
         envs.trust(saved.env)  # the user named the sweep's task
     envs.require_trusted(saved.env)
-    return saved.replace()  # the checks that need the task's class, now that it is trusted
+    return check_task(saved)  # the checks that need the task's class, now that it is trusted
 
 
 def main(argv: Sequence[str] | None = None) -> int:

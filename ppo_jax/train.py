@@ -25,12 +25,13 @@ from ppo_jax.cli import BOOL_HELP, bool_flags, enable_compilation_cache, flag_va
 
 
 def parse(argv: Sequence[str], log: Callable[[str], None] = print):
-    """Builds the :class:`TrainConfig` the command line asks for (raises ``ValueError``);
-    ``log`` gets the preset ``--preset auto`` chose and why."""
+    """Builds the :class:`TrainConfig` the command line asks for, its task's class found and its
+    ``--env-kwargs`` checked against it (raises ``ValueError``); ``log`` gets the preset
+    ``--preset auto`` chose and why."""
     import tyro
 
     import envs
-    from ppo_jax.config import TrainConfig, deferred_validation
+    from ppo_jax.config import TrainConfig, check_task, deferred_validation
     from ppo_jax.presets import LAYOUT_CHOICES, preset
 
     argv, layout = _preset_flag(argv)
@@ -68,14 +69,14 @@ def parse(argv: Sequence[str], log: Callable[[str], None] = print):
         if flag_value(argv, "--env"):  # the user named the run's task: they trust it
             envs.trust(base.env)
         envs.require_trusted(base.env)  # before anything is built or written
-        return command_line(base).replace()  # validates
+        return check_task(command_line(base).replace())  # validates, then imports the task
     env, algo = flag_value(argv, "--env") or TrainConfig.env, flag_value(argv, "--algo") or TrainConfig.algo
     envs.trust(env)  # a fresh run's task is the one the command line names
     if layout == "auto":
         layout, why, primary = _auto_layout(command_line(preset(env, algo)))
         if primary:
             log(f"preset: {layout} ({why}; --preset cpu or parallel chooses)")
-    return command_line(preset(env, algo, layout)).replace()  # validates
+    return check_task(command_line(preset(env, algo, layout)).replace())  # validates, then imports the task
 
 
 def _preset_flag(argv: Sequence[str]) -> tuple[list[str], str | None]:

@@ -2,10 +2,13 @@
 
 import dataclasses
 import math
+import subprocess
+import sys
 
 import pytest
 
 from ppo_jax import PRESETS, TrainConfig, preset
+from ppo_jax.config import check_task
 from ppo_jax.presets import PARALLEL_PRESETS, choose_layout
 
 
@@ -42,7 +45,26 @@ def test_indivisible_batch_names_fields_and_a_fix():
 )
 def test_bad_values(field, value, pattern):
     with pytest.raises(ValueError, match=pattern):
-        TrainConfig(**{"env": "pointmass", field: value})
+        check_task(TrainConfig(**{"env": "pointmass", field: value}))  # env_kwargs: checked against the class
+
+
+def test_building_a_config_imports_no_task(subprocess_env):
+    """A config is data: building one imports neither Gymnasium nor MuJoCo (the task's class and
+    its options are checked by ``check_task``, which imports them)."""
+    code = (
+        "import sys\n"
+        "from ppo_jax.config import TrainConfig, check_task\n"
+        "heavy = ('gymnasium', 'mujoco', 'mujoco.mjx')\n"
+        "cfg = TrainConfig(env='hopper', backend='mjx', env_kwargs={'iterations': 2})\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+        "check_task(cfg)\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=subprocess_env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    built, checked = out.stdout.splitlines()
+    assert built == "[]", built
+    assert "mujoco" in checked, checked  # the check did import the task (the test would pass for nothing otherwise)
 
 
 def test_every_float_setting_refuses_nan_and_inf_but_reward_clip_takes_inf():

@@ -385,7 +385,7 @@ def test_bad_backend_input_is_refused():
     with pytest.raises(ValueError, match="threads.*native backend"):
         ppo_jax.TrainConfig(env="hopper", backend="mjx", env_kwargs={"threads": 2})
     with pytest.raises(ValueError, match="no option backend"):
-        ppo_jax.TrainConfig(env="hopper", env_kwargs={"backend": "native"})
+        ppo_jax.config.check_task(ppo_jax.TrainConfig(env="hopper", env_kwargs={"backend": "native"}))
     with pytest.raises(ValueError, match="num_devices=2 with backend='native'"):
         ppo_jax.TrainConfig(env="hopper", backend="native", num_devices=2)
 

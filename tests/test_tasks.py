@@ -141,7 +141,7 @@ def test_a_task_path_that_does_not_resolve_says_what_to_give(tmp_path):
     with pytest.raises(ValueError, match="not a task name or a path to a task class"):
         envs.canonical("tasks.py:not-a-class")
     with pytest.raises(ValueError, match="env=.*there is no file"):
-        ppo_jax.TrainConfig(env=missing)  # a config named in code imports its task to check it
+        ppo_jax.config.check_task(ppo_jax.TrainConfig(env=missing))  # imports the task to check it
 
 
 @pytest.fixture

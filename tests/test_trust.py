@@ -91,14 +91,15 @@ def test_reading_a_run_imports_nothing_and_load_needs_trust(trained, tmp_path):
 
 
 def test_a_path_named_in_code_is_trusted(tmp_path):
-    """``TrainConfig(env=...)`` and ``envs.make(path)`` of one's own import the task as before."""
+    """A path named in code (``TrainConfig(env=...)``, ``envs.make(path)``) is imported by the
+    checks of its class (``check_task``) and by ``envs.make``."""
     (tmp_path / "task.py").write_text(MARKED_TASK)
     path = f"{tmp_path / 'task.py'}:Marked"
     assert envs.canonical(path) == path and not (tmp_path / "imported").exists()  # the name alone imports nothing
-    TrainConfig(env=path, env_kwargs={"dt": 0.05})  # its options checked against the class
+    ppo_jax.config.check_task(TrainConfig(env=path, env_kwargs={"dt": 0.05}))  # its options checked
     assert (tmp_path / "imported").exists()
     with pytest.raises(ValueError, match="env_kwargs .*task .* has no option speed"):
-        TrainConfig(env=path, env_kwargs={"speed": 1.0})
+        ppo_jax.config.check_task(TrainConfig(env=path, env_kwargs={"speed": 1.0}))
 
 
 def test_evaluate(trained, tmp_path, capsys):

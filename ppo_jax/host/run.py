@@ -7,7 +7,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from ppo_jax.config import TrainConfig
+from ppo_jax.config import TrainConfig, check_task
 from ppo_jax.core import program
 from ppo_jax.core.trainer import resolve_backend
 from ppo_jax.host import distributed, loop
@@ -34,6 +34,7 @@ def train_run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: C
     become non-finite, and :class:`~ppo_jax.host.signals.Interrupted` on SIGINT or
     SIGTERM (the run saved where it was).
     """
+    check_task(cfg)  # the task's class and its options, before a run directory is made
     check_wandb(cfg)
     distributed.initialize(cfg)
     if not distributed.is_primary():
