@@ -92,7 +92,7 @@ def __getattr__(name: str):
 
 
 from ppo_jax import algos  # noqa: E402
-from ppo_jax.algos.base import Hyperparams  # noqa: E402
+from ppo_jax.algos.base import TracedParams as Hyperparams  # noqa: E402
 from ppo_jax.config import TrainConfig  # noqa: E402
 from ppo_jax.core import gae, losses  # noqa: E402
 from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys  # noqa: E402

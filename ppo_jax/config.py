@@ -15,7 +15,7 @@ A third group, :data:`HOST_FIELDS`, never enters the compiled program
 
 ``algo`` picks the update rule (:mod:`ppo_jax.algos`). Settings whose default
 depends on the algorithm are ``None`` in the class and take the algorithm's
-default when the config is built (each algorithm's ``SETTINGS``); a setting
+default when the config is built (each algorithm's ``DEFAULTS``); a setting
 that only another algorithm reads must stay unset.
 
 Building a config imports no task: :func:`check_task` finds the task's class and checks
@@ -40,7 +40,7 @@ Activation = Literal["tanh", "relu", "silu", "elu"]
 Backend = Literal["auto", "mjx", "native"]
 Algo = Literal["ppo", "a2c", "trpo"]
 
-#: Fields that become arrays in the train state (each algorithm's ``Hyperparams``
+#: Fields that become arrays in the train state (each algorithm's ``TracedParams``
 #: holds those it reads); a resumed run takes their new values. (``anneal_lr`` enters
 #: as the traced ``anneal_iterations``.)
 TRACED_FIELDS = (
@@ -335,7 +335,7 @@ def _algorithm_settings() -> dict[str, dict[str, Any]]:
     """``{algo: {field: default}}``: the settings each algorithm reads whose default is its own."""
     from ppo_jax import algos
 
-    return {name: algos.get(name).SETTINGS for name in algos.names()}
+    return {name: algos.get(name).DEFAULTS for name in algos.names()}
 
 
 def _resolve_algorithm_defaults(c: TrainConfig) -> None:

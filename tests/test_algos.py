@@ -192,7 +192,7 @@ def numpy_kl(m0, s0, m1, s1) -> float:
 def test_accepted_trpo_step_stays_in_the_trust_region_and_improves(target_kl, kl_reduction):
     ctx = trpo_context(target_kl=target_kl, kl_reduction=kl_reduction)
     params, stats, samples = fake_samples(ctx, 256, jax.random.PRNGKey(1))
-    hp = trpo.Hyperparams.from_config(ctx.cfg)
+    hp = trpo.TracedParams.from_config(ctx.cfg)
     new_policy, m = jax.jit(functools.partial(trpo.policy_step, ctx))(params["policy"], samples, stats, hp)
     assert float(m["line_search_accepted"]) == 1.0
     m0, s0 = ctx.policy(params["policy"], stats, samples.obs)
@@ -230,7 +230,7 @@ def test_rejected_step_leaves_the_policy_unchanged():
     np.testing.assert_array_equal(np.asarray(new), np.asarray(theta))
     # And the whole step with no advantage signal moves nothing.
     flat = samples.replace(advantage=jnp.zeros_like(samples.advantage))
-    hp = trpo.Hyperparams.from_config(ctx.cfg)
+    hp = trpo.TracedParams.from_config(ctx.cfg)
     unchanged, m = trpo.policy_step(ctx, params["policy"], flat, stats, hp)
     assert float(m["line_search_accepted"]) == 0.0
     for a, b in zip(jax.tree.leaves(unchanged), jax.tree.leaves(params["policy"]), strict=True):
@@ -254,7 +254,7 @@ def test_ppo_update_equals_a_loop_over_minibatches_normalised_one_by_one(target_
     networks = make_networks(cfg, 2, -np.ones(2), np.ones(2))
     ctx = Context(cfg, networks, None, 1)
     params, stats, samples = fake_samples(ctx, 64, jax.random.PRNGKey(5))
-    hp = ppo.Hyperparams.from_config(cfg)
+    hp = ppo.TracedParams.from_config(cfg)
     learner = ppo.make_learner(ctx)
     key = jax.random.PRNGKey(1)
     got, _, metrics = jax.jit(lambda p, o: learner.update(p, o, samples, stats, hp, hp.learning_rate, key))(
@@ -309,7 +309,7 @@ def test_update_on_two_devices_equals_one_device(algo):
     two = Context(cfg, networks, AXIS, 2)
     params, stats, samples = fake_samples(one, 128, jax.random.PRNGKey(3))
     module = {"ppo": ppo, "a2c": a2c, "trpo": trpo}[algo]
-    hp = module.Hyperparams.from_config(cfg)
+    hp = module.TracedParams.from_config(cfg)
     if algo in ("ppo", "a2c"):
         opt_state = module.make_learner(one).init(params)
         key = jax.random.PRNGKey(0)

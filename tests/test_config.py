@@ -266,10 +266,10 @@ def test_every_field_is_traced_static_or_host_side():
     groups = [set(TRACED_FIELDS), set(STATIC_FIELDS), set(HOST_FIELDS)]
     assert sorted(names) == sorted(n for g in groups for n in g)  # each exactly once
     fields_of = lambda cls: {"anneal_lr" if f.name == "anneal_iterations" else f.name for f in dataclasses.fields(cls)}
-    traced = set().union(*(fields_of(algos.get(a).Hyperparams) for a in algos.names()))
+    traced = set().union(*(fields_of(algos.get(a).TracedParams) for a in algos.names()))
     assert traced == set(TRACED_FIELDS)  # what the algorithms trace, and nothing else
     for a in algos.names():
-        assert set(algos.get(a).SETTINGS) <= set(names)
+        assert set(algos.get(a).DEFAULTS) <= set(names)
 
 
 @pytest.mark.parametrize("platform", ["cpu", "gpu", "tpu"])

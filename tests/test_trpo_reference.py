@@ -230,7 +230,7 @@ def problem(action_size: int, kl_reduction: str = "mean", target_kl: float = SB3
 
 
 def jax_step(ctx, params, samples):
-    hp = trpo.Hyperparams.from_config(ctx.cfg)
+    hp = trpo.TracedParams.from_config(ctx.cfg)
     stats = RunningStats.create(OBS)
     return jax.jit(functools.partial(trpo.policy_step, ctx))(params, samples, stats, hp)
 

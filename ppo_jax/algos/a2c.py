@@ -19,7 +19,7 @@ from ppo_jax.core import losses
 from ppo_jax.core.normalize import RunningStats
 
 #: The config fields A2C reads, at its defaults (SB3's ``A2C``).
-SETTINGS: dict[str, Any] = dict(
+DEFAULTS: dict[str, Any] = dict(
     unroll_length=5,
     learning_rate=7e-4,
     gae_lambda=1.0,
@@ -33,7 +33,7 @@ SETTINGS: dict[str, Any] = dict(
 
 
 @struct.dataclass
-class Hyperparams(base.Hyperparams):
+class TracedParams(base.TracedParams):
     vf_coef: jax.Array
     ent_coef: jax.Array
     max_grad_norm: jax.Array
@@ -48,7 +48,7 @@ def optimizer(max_grad_norm: jax.Array, alpha: jax.Array, eps: float) -> optax.G
     )
 
 
-def loss(ctx: Context, params: Params, samples: Samples, stats: RunningStats, hp: Hyperparams):
+def loss(ctx: Context, params: Params, samples: Samples, stats: RunningStats, hp: TracedParams):
     mean, log_std = ctx.policy(params["policy"], stats, samples.obs)
     adv = samples.advantage
     if ctx.cfg.normalize_advantages:
@@ -67,10 +67,10 @@ def loss(ctx: Context, params: Params, samples: Samples, stats: RunningStats, hp
 def make_learner(ctx: Context) -> Learner:
     eps = ctx.cfg.rmsprop_eps
 
-    def update(params: Params, opt_state, samples: Samples, stats, hp: Hyperparams, lr, key):
+    def update(params: Params, opt_state, samples: Samples, stats, hp: TracedParams, lr, key):
         del key  # one step on the whole batch: nothing to shuffle
         (_, metrics), grads = jax.value_and_grad(lambda p: loss(ctx, p, samples, stats, hp), has_aux=True)(params)
-        grads, metrics = ctx.mean((grads, metrics))  # one collective for both
+        grads, metrics = ctx.mean_over_devices((grads, metrics))  # one collective for both
         updates, opt_state = optimizer(hp.max_grad_norm, hp.rmsprop_alpha, eps).update(grads, opt_state, params)
         params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
         return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}

@@ -2,9 +2,9 @@
 
 An algorithm module (``ppo``, ``a2c``, ``trpo``) provides:
 
-- ``SETTINGS``: its defaults of the :class:`~ppo_jax.config.TrainConfig` fields
+- ``DEFAULTS``: its defaults of the :class:`~ppo_jax.config.TrainConfig` fields
   it reads whose default is its own (the config fills them in);
-- ``Hyperparams``: a subclass of :class:`Hyperparams` with its traced numbers;
+- ``TracedParams``: a subclass of :class:`TracedParams` with its traced numbers;
 - ``make_learner(ctx) -> Learner``: its optimiser state and its update rule.
 
 The trainer (:mod:`ppo_jax.core.trainer`) does everything else: rollout, values,
@@ -27,50 +27,13 @@ from ppo_jax.core.normalize import RunningStats
 Params = dict[str, Any]  # {"policy": ..., "value": ...}
 
 
-class Settings(Protocol):
-    """The run settings an update rule reads: a :class:`ppo_jax.config.TrainConfig`, which
-    imports the algorithms (for their ``SETTINGS``), so they name only what they read.
-    :meth:`Hyperparams.from_config` reads the traced fields by their names as well."""
-
-    @property
-    def batch_size(self) -> int: ...
-    @property
-    def minibatch_size(self) -> int: ...
-    @property
-    def num_minibatches(self) -> int: ...
-    @property
-    def update_epochs(self) -> int: ...
-    @property
-    def num_iterations(self) -> int: ...
-    @property
-    def anneal_lr(self) -> bool: ...
-    @property
-    def normalize_observations(self) -> bool: ...
-    @property
-    def normalize_advantages(self) -> bool | None: ...
-    @property
-    def clip_value(self) -> bool | None: ...
-    @property
-    def target_kl(self) -> float | None: ...
-    @property
-    def adam_eps(self) -> float | None: ...
-    @property
-    def rmsprop_eps(self) -> float | None: ...
-    @property
-    def kl_reduction(self) -> str | None: ...
-    @property
-    def cg_max_steps(self) -> int | None: ...
-    @property
-    def line_search_steps(self) -> int | None: ...
-
-
 Metrics = dict[str, jax.Array]
 
 
 @struct.dataclass
-class Hyperparams:
-    """The traced numbers every algorithm reads: float32 scalars, so one compiled
-    program serves any value. Subclasses add their own fields; :meth:`from_config`
+class TracedParams:
+    """The traced settings every algorithm reads, as float32 scalars in the train state, so
+    one compiled program serves any value. Subclasses add their own fields; :meth:`from_config`
     fills each field from the config field of the same name."""
 
     learning_rate: jax.Array
@@ -81,7 +44,7 @@ class Hyperparams:
     anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
 
     @classmethod
-    def from_config(cls, cfg: Settings) -> Hyperparams:
+    def from_config(cls, cfg: Any) -> TracedParams:
         def value(name: str) -> Any:
             if name == "anneal_iterations":
                 return cfg.num_iterations if cfg.anneal_lr else jnp.inf
@@ -91,7 +54,7 @@ class Hyperparams:
         return cls(**{f.name: jnp.asarray(value(f.name), jnp.float32) for f in dataclasses.fields(cls)})
 
 
-def current_learning_rate(hp: Hyperparams, iteration: jax.Array) -> jax.Array:
+def current_learning_rate(hp: TracedParams, iteration: jax.Array) -> jax.Array:
     """Linear decay to zero at ``anneal_iterations`` (constant when that is infinite)."""
     frac = jnp.clip(1.0 - iteration.astype(jnp.float32) / hp.anneal_iterations, 0.0, 1.0)
     return hp.learning_rate * frac
@@ -129,15 +92,15 @@ class Context:
     """What an update rule may use: the config, the networks, and the device axis.
 
     Inside the chunk's ``shard_map`` each device holds ``1 / num_devices`` of the
-    samples; :meth:`mean` averages over devices (the identity on one device).
+    samples; :meth:`mean_over_devices` averages over them (the identity on one device).
     """
 
-    cfg: Settings
+    cfg: Any  # the run's TrainConfig: the config imports the algorithms, so they name what they read
     networks: Networks
     axis: str | None  # mesh axis name inside shard_map; None on one device
     num_devices: int
 
-    def mean(self, tree: Any) -> Any:
+    def mean_over_devices(self, tree: Any) -> Any:
         """The mean over devices of every leaf (each device's value is a mean over
         equal-sized shares, so this is the mean over the whole batch).
 
@@ -187,8 +150,8 @@ class Learner:
 class Algorithm(Protocol):
     """What an algorithm module provides (``ppo_jax.algos.ppo`` is one)."""
 
-    SETTINGS: dict[str, Any]  # its defaults of the config fields whose default is its own
-    Hyperparams: type[Hyperparams]  # its traced numbers
+    DEFAULTS: dict[str, Any]  # its defaults of the config fields whose default is its own
+    TracedParams: type[TracedParams]  # its traced numbers
 
     DIVERGENCE_ADVICE: str  # what to try when a run's losses or parameters become non-finite
 

@@ -20,7 +20,7 @@ from ppo_jax.core import losses
 from ppo_jax.core.normalize import RunningStats
 
 #: The config fields PPO reads, at its defaults.
-SETTINGS: dict[str, Any] = dict(
+DEFAULTS: dict[str, Any] = dict(
     unroll_length=32,
     num_minibatches=8,
     update_epochs=4,
@@ -38,7 +38,7 @@ SETTINGS: dict[str, Any] = dict(
 
 
 @struct.dataclass
-class Hyperparams(base.Hyperparams):
+class TracedParams(base.TracedParams):
     clip_eps: jax.Array
     vf_coef: jax.Array
     ent_coef: jax.Array
@@ -51,7 +51,7 @@ def optimizer(max_grad_norm: jax.Array, adam_eps: float) -> optax.GradientTransf
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam(eps=adam_eps))
 
 
-def loss(ctx: Context, params: Params, mb: Samples, stats: RunningStats, hp: Hyperparams):
+def loss(ctx: Context, params: Params, mb: Samples, stats: RunningStats, hp: TracedParams):
     """``-(L_CLIP - c1 L_VF + c2 H)`` on one minibatch (advantages already normalised
     where the config says so, see :func:`epoch`) and its metrics."""
     cfg = ctx.cfg
@@ -72,10 +72,10 @@ def loss(ctx: Context, params: Params, mb: Samples, stats: RunningStats, hp: Hyp
     )
 
 
-def sgd_step(ctx: Context, params: Params, opt_state: Any, mb: Samples, stats: RunningStats, hp: Hyperparams, lr):
+def sgd_step(ctx: Context, params: Params, opt_state: Any, mb: Samples, stats: RunningStats, hp: TracedParams, lr):
     """One Adam step on the whole minibatch (every device's share of it)."""
     (_, metrics), grads = jax.value_and_grad(functools.partial(loss, ctx), has_aux=True)(params, mb, stats, hp)
-    grads, metrics = ctx.mean((grads, metrics))  # one collective for both
+    grads, metrics = ctx.mean_over_devices((grads, metrics))  # one collective for both
     updates, opt_state = optimizer(hp.max_grad_norm, ctx.cfg.adam_eps).update(grads, opt_state, params)
     params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state, {**metrics, "grad_norm": optax.global_norm(grads)}
@@ -106,7 +106,7 @@ def minibatch_step(ctx: Context, stats, hp, lr, carry, mb: Samples):
     return (params, opt_state, stopped), (m, applied)
 
 
-def epoch(ctx: Context, samples: Samples, stats, hp: Hyperparams, lr, carry, key):
+def epoch(ctx: Context, samples: Samples, stats, hp: TracedParams, lr, carry, key):
     """One pass over ``samples`` in shuffled minibatches; stops the next epochs past ``target_kl``.
 
     Each minibatch's advantages are normalised over that minibatch (every device's share
@@ -125,7 +125,7 @@ def epoch(ctx: Context, samples: Samples, stats, hp: Hyperparams, lr, carry, key
 
 
 def make_learner(ctx: Context) -> Learner:
-    def update(params: Params, opt_state, samples: Samples, stats, hp: Hyperparams, lr, key):
+    def update(params: Params, opt_state, samples: Samples, stats, hp: TracedParams, lr, key):
         keys = jax.random.split(key, ctx.cfg.update_epochs)
         one_epoch = functools.partial(epoch, ctx, samples, stats, hp, lr)
         (params, opt_state, _), (m, applied) = jax.lax.scan(one_epoch, (params, opt_state, jnp.zeros((), bool)), keys)

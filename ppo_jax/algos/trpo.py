@@ -58,7 +58,7 @@ from ppo_jax.core.normalize import RunningStats
 
 #: The config fields TRPO reads, at its defaults (sb3-contrib's ``TRPO``; the value
 #: function's minibatches are 128 transitions of the default 256 x 32 batch).
-SETTINGS: dict[str, Any] = dict(
+DEFAULTS: dict[str, Any] = dict(
     unroll_length=32,
     num_minibatches=64,
     update_epochs=10,
@@ -76,7 +76,7 @@ SETTINGS: dict[str, Any] = dict(
 
 
 @struct.dataclass
-class Hyperparams(base.Hyperparams):
+class TracedParams(base.TracedParams):
     target_kl: jax.Array
     cg_damping: jax.Array
     line_search_shrink: jax.Array
@@ -123,7 +123,7 @@ def fisher_vector_product(
     distribution: Callable[[Vector], tuple[jax.Array, jax.Array]],
     theta: Vector,
     damping: jax.Array,
-    mean: Callable[[jax.Array], jax.Array] = lambda x: x,
+    mean_over_devices: Callable[[jax.Array], jax.Array] = lambda x: x,
     kl_reduction: KLReduction = "mean",
 ) -> Callable[[Vector], Vector]:
     """``v -> (F + damping I) v``, ``F`` the Hessian at ``theta`` of the trust
@@ -132,7 +132,7 @@ def fisher_vector_product(
     ``mean_i J_i^T M_i J_i / A`` (``/ 1`` for ``"sum"``) with ``J_i`` the Jacobian
     of sample ``i``'s ``(mean, log_std)`` and ``M = diag(1/sigma^2, 2)`` the
     Gaussian's Fisher matrix in those coordinates. The damping is added to that
-    ``F``, as sb3-contrib does. ``mean`` averages over devices."""
+    ``F``, as sb3-contrib does. ``mean_over_devices`` averages the product over devices."""
     (mu, log_std), jvp = jax.linearize(distribution, theta)
     _, vjp = jax.vjp(distribution, theta)
     count = mu.shape[0] * kl_divisor(kl_reduction, mu.shape[-1])  # samples (x dimensions) averaged over
@@ -141,7 +141,7 @@ def fisher_vector_product(
     def fvp(v: Vector) -> Vector:
         d_mu, d_log_std = jvp(v)
         (g,) = vjp((precision * d_mu / count, 2.0 * d_log_std / count))
-        return mean(g) + damping * v
+        return mean_over_devices(g) + damping * v
 
     return fvp
 
@@ -176,7 +176,7 @@ def line_search(
     }
 
 
-def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: RunningStats, hp: Hyperparams):
+def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: RunningStats, hp: TracedParams):
     """The KL-constrained natural-gradient step of the policy."""
     box = ctx.networks.box
     adv = samples.advantage
@@ -194,16 +194,16 @@ def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: Runni
 
     def kl(theta: Vector) -> jax.Array:  # KL(pi_theta || pi_old), sb3-contrib's order
         mean, log_std = distribution(theta)
-        return ctx.mean(jnp.mean(losses.gaussian_kl(mean, log_std, mean0, log_std0)) / divisor)
+        return ctx.mean_over_devices(jnp.mean(losses.gaussian_kl(mean, log_std, mean0, log_std0)) / divisor)
 
     objective0, grad = jax.value_and_grad(local_objective)(theta0)
-    objective0, grad = ctx.mean((objective0, grad))  # the whole batch's, on every device (one collective)
-    fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean, ctx.cfg.kl_reduction)
+    objective0, grad = ctx.mean_over_devices((objective0, grad))  # the whole batch's, on every device (one collective)
+    fvp = fisher_vector_product(distribution, theta0, hp.cg_damping, ctx.mean_over_devices, ctx.cfg.kl_reduction)
     direction, residual = conjugate_gradient(fvp, grad, ctx.cfg.cg_max_steps)
     curvature = jnp.vdot(direction, fvp(direction))
     scale = jnp.sqrt(2.0 * hp.target_kl / curvature)
     scale = jnp.where((curvature > 0) & jnp.isfinite(scale), scale, 0.0)
-    objective = lambda theta: ctx.mean(local_objective(theta))
+    objective = lambda theta: ctx.mean_over_devices(local_objective(theta))
     theta, metrics = line_search(
         objective,
         kl,
@@ -218,7 +218,7 @@ def policy_step(ctx: Context, policy_params: Any, samples: Samples, stats: Runni
         "surrogate": objective0,
         "policy_grad_norm": jnp.linalg.norm(grad),
         "cg_residual": residual,
-        "entropy": ctx.mean(jnp.mean(box.entropy(log_std0))),
+        "entropy": ctx.mean_over_devices(jnp.mean(box.entropy(log_std0))),
     }
     return unravel(theta), metrics
 
@@ -228,7 +228,7 @@ def value_step(ctx: Context, stats, lr, carry, mb: Samples):
     value_params, opt_state = carry
     value_loss = lambda p: jnp.mean(jnp.square(mb.ret - ctx.value(p, stats, mb.obs)))
     loss, grads = jax.value_and_grad(value_loss)(value_params)
-    loss, grads = ctx.mean((loss, grads))  # one collective for both
+    loss, grads = ctx.mean_over_devices((loss, grads))  # one collective for both
     updates, opt_state = optax.scale_by_adam(eps=ctx.cfg.adam_eps).update(grads, opt_state, value_params)
     value_params = jax.tree.map(lambda p, u: p - lr * u, value_params, updates)
     return (value_params, opt_state), (loss, optax.global_norm(grads))
@@ -247,7 +247,7 @@ def fit_value(ctx: Context, value_params: Any, opt_state: Any, samples: Samples,
 
 
 def make_learner(ctx: Context) -> Learner:
-    def update(params: Params, opt_state, samples: Samples, stats, hp: Hyperparams, lr, key):
+    def update(params: Params, opt_state, samples: Samples, stats, hp: TracedParams, lr, key):
         policy_params, policy_metrics = policy_step(ctx, params["policy"], samples, stats, hp)
         value_params, opt_state, value_metrics = fit_value(ctx, params["value"], opt_state, samples, stats, lr, key)
         return {"policy": policy_params, "value": value_params}, opt_state, {**policy_metrics, **value_metrics}

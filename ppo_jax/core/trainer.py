@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import envs
 from ppo_jax import algos
-from ppo_jax.algos.base import Context, Hyperparams, Learner, Metrics, Params, Samples, current_learning_rate
+from ppo_jax.algos.base import Context, Learner, Metrics, Params, Samples, TracedParams, current_learning_rate
 from ppo_jax.config import TrainConfig, check_device_split
 from ppo_jax.core.gae import compute_gae
 from ppo_jax.core.networks import Networks, make_networks
@@ -45,7 +45,7 @@ class TrainState:
     discounted_return: jax.Array  # [num_envs]: each env's discounted return so far this episode
     key: jax.Array  # uint32[2]
     iteration: jax.Array  # int32[]: iterations done; env steps = iteration * batch_size
-    hparams: Hyperparams  # the algorithm's traced numbers
+    hparams: TracedParams  # the algorithm's traced numbers
 
     @property
     def policy_params(self) -> Any:
@@ -239,7 +239,7 @@ def make_train(
             discounted_return=jnp.zeros(cfg.num_envs, jnp.float32),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
-            hparams=algo.Hyperparams.from_config(cfg),
+            hparams=algo.TracedParams.from_config(cfg),
         )
 
     iteration = make_iteration(ctx, learner, make_rollout(local_env, networks, cfg.unroll_length))
@@ -298,7 +298,7 @@ def make_iteration(
 
 def _metrics(ctx: Context, train: Metrics, lr: jax.Array, params: Params, values, returns, tr, sums) -> Metrics:
     """The iteration's metrics: the update's (``train/``), the rollout's and its episodes'."""
-    mean = ctx.mean
+    mean = ctx.mean_over_devices
     sums = jax.lax.psum(sums, ctx.axis) if ctx.axis else sums  # the episodes of every device
     metrics = {f"train/{k}": v for k, v in train.items()}
     metrics["train/learning_rate"] = lr
