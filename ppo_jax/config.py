@@ -1,27 +1,18 @@
 """Training configuration: one frozen dataclass, validated on construction.
 
-Fields fall in two groups:
+Each field declares its kind (:mod:`ppo_jax.algos.fields`), which the lists of each kind are
+read from: **traced** fields (:data:`TRACED_FIELDS`: learning rate, coefficients, gamma,
+lambda, ...) are numbers in the train state, so one compiled program serves every value and
+a resumed run takes new ones; **static** ones (:data:`STATIC_FIELDS`: the algorithm, the
+task, the batch's shape, network sizes, ...) are compiled into the program; **host** ones
+(:data:`HOST_FIELDS`: budget, devices, evaluation, logging, checkpoints) never enter it.
 
-- **static** fields fix the shapes of the compiled program (number of envs,
-  unroll length, minibatches, epochs, network sizes, chunk length). Changing
-  one compiles a new program.
-- **traced** fields (:data:`TRACED_FIELDS`) are numbers that enter the
-  compiled program as arrays in the train state (learning rate, clip range,
-  coefficients, gamma, lambda, ...). One compiled program serves every value,
-  so sweeps ``jax.vmap`` over them without recompiling.
-
-A third group, :data:`HOST_FIELDS`, never enters the compiled program
-(the budget, evaluation, logging, checkpoints, the run directory).
-
-``algo`` picks the update rule (:mod:`ppo_jax.algos`). Settings whose default
-depends on the algorithm are ``None`` in the class and take the algorithm's
-default when the config is built (each algorithm's ``DEFAULTS``); a setting
-that only another algorithm reads must stay unset.
-
-Building a config imports no task: :func:`check_task` finds the task's class and checks
-``env_kwargs`` against it, as the commands and ``ppo_jax.train`` do before anything compiles.
-
-Per-(algorithm, task) presets live in :mod:`ppo_jax.presets`.
+``algo`` picks the update rule (:mod:`ppo_jax.algos`). Each algorithm declares the fields
+only it reads (its ``ConfigFields``, a base class of :class:`TrainConfig`), its defaults
+(``DEFAULTS``: they fill the fields left ``None``; another algorithm's stay unset) and the
+checks of its settings (``check``). Building a config imports no task: :func:`check_task`
+does, as the commands and ``ppo_jax.train`` do before anything compiles. Per-(algorithm,
+task) presets live in :mod:`ppo_jax.presets`.
 """
 
 from __future__ import annotations
@@ -32,197 +23,147 @@ import dataclasses
 import json
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from ppo_jax import algos
+from ppo_jax.algos.fields import (
+    OptimisationFields,
+    check_optimisation,
+    check_positive_int,
+    names_of_kind,
+    need,
+    setting,
+)
+
 Activation = Literal["tanh", "relu", "silu", "elu"]
 Backend = Literal["auto", "mjx", "native"]
-Algo = Literal["ppo", "a2c", "trpo"]
-
-#: Fields that become arrays in the train state (each algorithm's ``TracedParams``
-#: holds those it reads); a resumed run takes their new values. (``anneal_lr`` enters
-#: as the traced ``anneal_iterations``.)
-TRACED_FIELDS = (
-    "learning_rate",
-    "anneal_lr",
-    "gamma",
-    "gae_lambda",
-    "reward_scale",
-    "reward_clip",
-    "clip_eps",
-    "vf_coef",
-    "ent_coef",
-    "max_grad_norm",
-    "target_kl",
-    "rmsprop_alpha",
-    "cg_damping",
-    "line_search_shrink",
-)
+Algo = Literal[algos.names()]  # the registered algorithms (--help lists them)
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """One run's settings (its algorithm, task, sizes, numbers and host side); every field
-    is a command-line flag of ``ppo_jax.train``."""
+class _RunFields:
+    """The first fields of :class:`TrainConfig` (``--help`` lists the fields in their order):
+    the algorithm, the task, the sizes and the processes."""
 
     # ---- algorithm
-    algo: Algo = "ppo"
+    algo: Algo = setting("ppo", kind="static")
     """Update rule: ``ppo`` (clipped surrogate, minibatch Adam epochs), ``a2c`` (one
     RMSprop step per rollout) or ``trpo`` (natural-gradient step in a KL trust region)."""
 
     # ---- task
-    env: str = "halfcheetah"
+    env: str = setting("halfcheetah", kind="static")
     """Task name (see ``envs.names()``) or its Gymnasium id (``Walker2d-v5``), kept as the name."""
-    backend: Backend = "auto"
+    backend: Backend = setting("auto", kind="static")
     """Physics of the MuJoCo tasks: ``mjx`` (MuJoCo's JAX port; runs on any device, GPUs
     included), ``native`` (MuJoCo's C engine through ``mujoco.batch``, stepped from inside
     the compiled program: several times faster on a CPU, and Gymnasium's physics exactly) or
     ``auto``: native where JAX sees only a CPU, mjx on an accelerator (a run resolves it when
     it starts, says which and why, and saves the resolved one in its ``config.json``)."""
-    env_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)
+    env_kwargs: dict[str, bool | int | float | str] = setting(kind="static", default_factory=dict)
     """Overrides of the task's constructor options: ``--env-kwargs iterations 2 terminate_when_unhealthy False``
     on the command line, ``{"iterations": 2}`` in Python."""
-    episode_length: int | None = None
+    episode_length: int | None = setting(None, kind="static")
     """Time limit in steps; ``None`` uses the task's Gymnasium limit."""
-    seed: int = 0
+    seed: int = setting(0, kind="host")
     """PRNG seed: the same seed gives the same numbers on the same machine."""
 
-    # ---- sizes (static: they shape the compiled program)
-    total_timesteps: int = 2_000_000
+    # ---- budget and sizes
+    total_timesteps: int = setting(2_000_000, kind="host")
     """Env steps to train for; rounded up to whole compiled chunks."""
-    num_envs: int = 256
+    num_envs: int = setting(256, kind="static")
     """Parallel environments stepped in one batch."""
-    unroll_length: int | None = None
+    unroll_length: int | None = setting(None, kind="static")
     """Steps per environment in each rollout; batch = num_envs * unroll_length (default:
     ppo 32, a2c 5, trpo 32)."""
-    num_minibatches: int | None = None
+    num_minibatches: int | None = setting(None, kind="static")
     """Minibatches per epoch; must divide the batch (ppo 8; trpo: of the value function's
     epochs, 64; a2c takes one step on the whole batch and has none)."""
-    update_epochs: int | None = None
+    update_epochs: int | None = setting(None, kind="static")
     """Passes over each rollout batch (ppo 4; trpo: the value function's epochs, 10)."""
-    iterations_per_chunk: int = 10
+    iterations_per_chunk: int = setting(10, kind="host")
     """Training iterations run by one call of the compiled chunk (host syncs in between)."""
-    num_devices: int | None = None
+    num_devices: int | None = setting(None, kind="host")
     """Devices of each process to split the env batch over (each of the run's devices steps
     num_envs/(its device count) envs; gradients are averaged); ``None``: as many local devices
     as divide the sizes. On a CPU, ppo_jax exposes one host device per core (see
     ``ppo_jax/__init__.py``)."""
 
     # ---- several processes (hosts), on jax.distributed (docs/DISTRIBUTED.md)
-    coordinator_address: str | None = None
+    coordinator_address: str | None = setting(None, kind="host")
     """``HOST:PORT`` of process 0, where the processes of a multi-process run meet (the same on
     every process); ``None``: one process, or what a cluster launcher (SLURM's ``srun``) sets."""
-    num_processes: int | None = None
+    num_processes: int | None = setting(None, kind="host")
     """Processes of a multi-process run (the same on every process); the env batch is split
     over all their devices. ``None``: one, or the cluster launcher's count."""
-    process_id: int | None = None
+    process_id: int | None = setting(None, kind="host")
     """This process's id, 0 to num_processes-1 (process 0 writes the logs and prints);
     ``None``: one process, or the cluster launcher's id."""
-    distributed_timeout: float = 300.0
+    distributed_timeout: float = setting(300.0, kind="host")
     """Seconds a process waits for every process to join before it gives up with a message;
     also, up to 100, how long a silent process may go before the others count it as lost."""
 
-    # ---- optimisation (traced: one compiled program serves every value)
-    learning_rate: float | None = None
-    """Step size of the optimiser: ppo Adam 3e-4, a2c RMSprop 7e-4, trpo the value
-    function's Adam 1e-3 (the policy's step is set by ``target_kl``)."""
-    anneal_lr: bool = False
-    """Decay the learning rate linearly to zero over ``total_timesteps``."""
-    gamma: float = 0.99
-    """Discount factor."""
-    gae_lambda: float | None = None
-    """GAE lambda (ppo 0.95, a2c 1.0, trpo 0.95)."""
-    normalize_advantages: bool | None = None
-    """Normalise advantages (ppo: within each minibatch; a2c, trpo: over the batch);
-    default on, off for a2c."""
-    reward_scale: float = 1.0
-    """Rewards are multiplied by this before GAE (after ``normalize_rewards``)."""
-    normalize_rewards: bool = False
-    """Divide rewards by the running standard deviation of the discounted return (Gymnasium's
-    ``NormalizeReward``, SB3's ``VecNormalize``), so value targets are of order one."""
-    reward_clip: float = 10.0
-    """With ``normalize_rewards``: clip each normalised reward to ``[-reward_clip, reward_clip]``
-    (SB3's ``VecNormalize(clip_reward=10.0)``; ``inf``: no clipping, as Gymnasium's
-    ``NormalizeReward``)."""
-    vf_coef: float | None = None
-    """ppo, a2c: weight c1 of the value loss (0.5)."""
-    ent_coef: float | None = None
-    """ppo, a2c: weight c2 of the entropy bonus (0.0)."""
-    max_grad_norm: float | None = None
-    """ppo, a2c: global-norm gradient clipping threshold (0.5)."""
-    target_kl: float | None = None
-    """ppo: stop the iteration's remaining epochs once an epoch's mean approx. KL exceeds
-    this (default: never); trpo: the KL bound of the policy step (0.01)."""
-    clip_eps: float | None = None
-    """ppo: ratio clip range (and value clip range when ``clip_value``), 0.2."""
-    clip_value: bool | None = None
-    """ppo: clip the value update around the rollout's value predictions (off)."""
-    adam_eps: float | None = None
-    """ppo, trpo: Adam epsilon (1e-5)."""
-    rmsprop_alpha: float | None = None
-    """a2c: RMSprop's smoothing constant (0.99)."""
-    rmsprop_eps: float | None = None
-    """a2c: RMSprop epsilon, added to the root of the mean square (1e-5)."""
-    cg_max_steps: int | None = None
-    """trpo: conjugate-gradient steps toward the natural gradient (15)."""
-    cg_damping: float | None = None
-    """trpo: damping added to the Fisher matrix (0.1)."""
-    line_search_shrink: float | None = None
-    """trpo: factor the step shrinks by at each line-search try (0.8)."""
-    line_search_steps: int | None = None
-    """trpo: line-search tries before the step is rejected (10)."""
-    kl_reduction: Literal["mean", "sum"] | None = None
-    """trpo: how the trust region's KL (a mean over the samples) treats the action dimensions:
-    ``mean`` averages over them too (sb3-contrib's: the Gaussian's KL divided by the action
-    size), ``sum`` sums them (the TRPO paper's: the whole Gaussian's KL); default ``mean``."""
+
+#: Each algorithm's own fields (its ``ConfigFields``), bases of :class:`TrainConfig`, whose fields
+#: come last base first: _RunFields's, OptimisationFields's, each algorithm's in registry order.
+_ALGORITHM_FIELDS = tuple(reversed([algos.get(name).ConfigFields for name in algos.names()]))
+
+
+@dataclass(frozen=True)
+class TrainConfig(*_ALGORITHM_FIELDS, OptimisationFields, _RunFields):
+    """One run's settings (its algorithm, task, sizes, numbers and host side); every field
+    is a command-line flag of ``ppo_jax.train``."""
 
     # ---- networks
-    normalize_observations: bool = True
+    normalize_observations: bool = setting(True, kind="static")
     """Keep running observation statistics and feed normalised observations."""
-    policy_hidden: tuple[int, ...] = (64, 64)
+    policy_hidden: tuple[int, ...] = setting((64, 64), kind="static")
     """Hidden layer widths of the policy network."""
-    value_hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = setting((64, 64), kind="static")
     """Hidden layer widths of the value network."""
-    activation: Activation = "tanh"
+    activation: Activation = setting("tanh", kind="static")
     """Hidden activation of both networks."""
-    init_log_std: float = 0.0
+    init_log_std: float = setting(0.0, kind="static")
     """Initial log standard deviation of the Gaussian policy."""
-    state_dependent_std: bool = False
+    state_dependent_std: bool = setting(False, kind="static")
     """Let the policy network output the log-std (default: one learned vector)."""
-    squash: bool = False
+    squash: bool = setting(False, kind="static")
     """Squash actions with tanh into the action box (default: clip Gaussian samples)."""
 
-    # ---- evaluation, logging, checkpoints (host side; never recompile the chunk)
-    eval_every: int = 10
+    # ---- evaluation, logging, checkpoints
+    eval_every: int = setting(10, kind="host")
     """Evaluate the deterministic policy every this many chunks (0: only at start and end)."""
-    num_eval_envs: int = 64
+    num_eval_envs: int = setting(64, kind="host")
     """Episodes per evaluation (one per env)."""
-    checkpoint_every: int = 0
+    checkpoint_every: int = setting(0, kind="host")
     """Save a checkpoint every this many iterations (rounded up to a chunk; 0: by time only)."""
-    checkpoint_minutes: float = 10.0
+    checkpoint_minutes: float = setting(10.0, kind="host")
     """Also save when this many minutes of training passed since the last save (0: never by time).
     A run always saves at its end and when interrupted (Ctrl-C, SIGTERM)."""
-    output_dir: str | None = "runs"
+    output_dir: str | None = setting("runs", kind="host")
     """Parent of the run directory; ``None`` writes nothing (notebooks)."""
-    run_name: str | None = None
+    run_name: str | None = setting(None, kind="host")
     """Run directory name; default ``{env}_s{seed}_{time}``."""
-    resume: str | None = None
+    resume: str | None = setting(None, kind="host")
     """Run directory to continue from its latest checkpoint."""
-    restart: bool = False
+    restart: bool = setting(False, kind="host")
     """With ``resume``: start that run again from iteration 0 when it has no checkpoint to
     continue from (without it such a resume is refused); its old files are kept in
     ``RUN/previous-<time>/``."""
-    progress: bool = True
+    progress: bool = setting(True, kind="host")
     """Show a progress bar."""
-    wandb: bool = False
+    wandb: bool = setting(False, kind="host")
     """Also log to Weights & Biases (``pip install 'ppo-jax[wandb]'``; with ``WANDB_MODE=offline``
     it logs into the run directory without a network, for ``wandb sync`` later)."""
-    wandb_project: str = "ppo_jax"
+    wandb_project: str = setting("ppo_jax", kind="host")
     """The Weights & Biases project of ``--wandb``."""
 
     def __post_init__(self) -> None:
-        _canonical_task(self)
+        # A Gymnasium id of a task (Walker2d-v5) becomes its name, so that config.json, presets
+        # and logs name each task one way; an unknown name is left for the validation to refuse.
+        with contextlib.suppress(ValueError):
+            object.__setattr__(self, "env", canonical_task(self.env))
         _resolve_algorithm_defaults(self)
         if _VALIDATING.get():
             _validate(self)
@@ -252,14 +193,10 @@ class TrainConfig:
         return self.batch_size * self.iterations_per_chunk
 
     def replace(self, **changes: Any) -> TrainConfig:
-        """A copy with ``changes`` applied (and validated).
-
-        A change of ``algo`` also moves every setting still at the old algorithm's
-        default to the new algorithm's default (a setting given a value of its own keeps it).
-        """
-        settings = _algorithm_settings()
-        if changes.get("algo", self.algo) != self.algo and self.algo in settings:
-            for name, default in settings[self.algo].items():
+        """A copy with ``changes`` applied (and validated). A change of ``algo`` also moves every
+        setting still at the old algorithm's default to the new one's (a value of one's own stays)."""
+        if changes.get("algo", self.algo) != self.algo and self.algo in algos.names():
+            for name, default in algos.get(self.algo).DEFAULTS.items():
                 if name not in changes and getattr(self, name) == default:
                     changes[name] = None
         return dataclasses.replace(self, **changes)
@@ -269,11 +206,10 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str, *, trust_task: bool = False) -> TrainConfig:
-        """The config saved as ``text`` (a run's config.json, a sweep's base). A task named by its
-        path (``dir/file.py:Class``) is not imported: a saved config does not trust its task
-        (``envs.distrust``) unless ``trust_task``, or unless this process trusted that path
-        already (``envs.trust``, ``--env PATH``); nothing imports it (:func:`check_task`,
-        ``envs.make``) until then."""
+        """The config saved as ``text`` (a run's config.json, a sweep's base). A saved config does not
+        trust a task named by its path (``dir/file.py:Class``; ``envs.distrust``) unless ``trust_task``
+        or this process trusted that path already (``envs.trust``, ``--env PATH``): nothing imports
+        it (:func:`check_task`, ``envs.make``) until then."""
         import envs
 
         data = json.loads(text)
@@ -300,50 +236,26 @@ class TrainConfig:
             raise ValueError(f"{path}: {err}") from err
 
 
-#: Host-side fields: they never enter the compiled program's numbers (budget, seed of a
-#: fresh run, chunk length, device count, evaluation, logging, checkpoints).
-HOST_FIELDS = (
-    "total_timesteps",
-    "seed",
-    "iterations_per_chunk",
-    "num_devices",
-    "coordinator_address",
-    "num_processes",
-    "process_id",
-    "distributed_timeout",
-    "eval_every",
-    "num_eval_envs",
-    "checkpoint_every",
-    "checkpoint_minutes",
-    "output_dir",
-    "run_name",
-    "resume",
-    "restart",
-    "progress",
-    "wandb",
-    "wandb_project",
+#: The traced fields: numbers in the train state (each algorithm's ``TracedParams`` holds those it
+#: reads; ``anneal_lr`` as ``anneal_iterations``), which a resumed run takes new values of.
+TRACED_FIELDS = names_of_kind(TrainConfig, "traced")
+#: The fields compiled into the program: a resumed run may not change them.
+STATIC_FIELDS = names_of_kind(TrainConfig, "static")
+#: The host-side fields, which never enter the compiled program.
+HOST_FIELDS = names_of_kind(TrainConfig, "host")
+
+
+# On import: an algorithm whose fields, defaults or traced numbers disagree with the config's is refused.
+algos.check_declarations(
+    TrainConfig, {*_RunFields.__annotations__, *OptimisationFields.__annotations__, *TrainConfig.__annotations__}
 )
-
-#: The fields compiled into the program (every field neither traced nor host-side):
-#: a resumed run may not change them.
-STATIC_FIELDS = tuple(
-    f.name for f in dataclasses.fields(TrainConfig) if f.name not in TRACED_FIELDS and f.name not in HOST_FIELDS
-)
-
-
-def _algorithm_settings() -> dict[str, dict[str, Any]]:
-    """``{algo: {field: default}}``: the settings each algorithm reads whose default is its own."""
-    from ppo_jax import algos
-
-    return {name: algos.get(name).DEFAULTS for name in algos.names()}
 
 
 def _resolve_algorithm_defaults(c: TrainConfig) -> None:
     """Fills the unset (``None``) settings of ``c.algo`` with that algorithm's defaults."""
-    settings = _algorithm_settings().get(c.algo)
-    if settings is None:
+    if c.algo not in algos.names():
         return  # an unknown algorithm; validation names the known ones
-    for name, default in settings.items():
+    for name, default in algos.get(c.algo).DEFAULTS.items():
         if getattr(c, name) is None:
             object.__setattr__(c, name, default)
 
@@ -378,50 +290,47 @@ def canonical_task(env: str) -> str:
     return envs.canonical(env)
 
 
-def _canonical_task(c: TrainConfig) -> None:
-    """``env`` as the registered task's name where it is a Gymnasium id of one (``Walker2d-v5``
-    becomes ``walker2d``), so that the run's config.json, presets and logs name the task one way;
-    an unknown name is left for the validation to refuse."""
-    import envs
-
-    try:
-        object.__setattr__(c, "env", envs.canonical(c.env))
-    except ValueError:
-        pass
-
-
 def _validate(c: TrainConfig) -> None:
-    """Raises ``ValueError`` naming the field, the value and what would work."""
+    """Raises ``ValueError`` naming the field, the value and what would work. The task's
+    class is not imported here (:func:`check_task`)."""
+    _check_finite(c)
+    _check_algorithm(c)
+    _check_sizes(c)
+    _check_launch(c)
+    algos.get(c.algo).check(c)  # before the shared numbers: an algorithm's own message goes first
+    check_optimisation(c)
+    _check_host(c)
+    _check_task_name(c)
 
-    def need(ok: bool, msg: str) -> None:
-        if not ok:
-            raise ValueError(msg)
 
-    for f in dataclasses.fields(c):  # nan and inf pass every comparison below, or pass none
+def _check_finite(c: TrainConfig) -> None:
+    """nan and inf pass every comparison of the checks, or pass none."""
+    for f in dataclasses.fields(c):
         value = getattr(c, f.name)
         if isinstance(value, float) and not math.isfinite(value) and not (f.name == "reward_clip" and value > 0):
             raise ValueError(f"{f.name}={value!r} must be a finite number (reward_clip alone takes inf)")
 
-    settings = _algorithm_settings()
-    need(c.algo in settings, f"algo={c.algo!r} is not an algorithm; available: {', '.join(settings)}")
-    own = settings[c.algo]
-    for name in sorted({k for s in settings.values() for k in s} - set(own)):
+
+def _check_algorithm(c: TrainConfig) -> None:
+    """A registered ``algo``, and no setting that only other algorithms read."""
+    own = algos.get(c.algo).DEFAULTS  # refuses an unknown one, naming the known ones
+    defaults = {name: algos.get(name).DEFAULTS for name in algos.names()}
+    for name in sorted({k for d in defaults.values() for k in d} - set(own)):
         if getattr(c, name) is not None:
-            users = [a for a, s in settings.items() if name in s]
+            users = [a for a, d in defaults.items() if name in d]
             raise ValueError(
                 f"{name}={getattr(c, name)!r} is a setting of {' and '.join(users)}, not of algo={c.algo!r}; "
                 f"drop it, or use --algo {users[0]}"
             )
+
+
+def _check_sizes(c: TrainConfig) -> None:
+    """The batch, its minibatches and devices, the networks and the episodes."""
     for name in ("num_envs", "unroll_length", "iterations_per_chunk", "num_eval_envs", "total_timesteps"):
-        value = getattr(c, name)
-        need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
-    for name in ("num_minibatches", "update_epochs", "cg_max_steps", "line_search_steps"):
-        value = getattr(c, name)
-        if name in own:
-            need(isinstance(value, int) and value >= 1, f"{name}={value!r} must be a positive integer")
-    need(
-        not c.restart or c.resume is not None, "restart=True starts a resumed run again; pass it with --resume RUN_DIR"
-    )
+        check_positive_int(c, name)
+    for name in ("num_minibatches", "update_epochs"):  # None where the algorithm has none
+        if getattr(c, name) is not None:
+            check_positive_int(c, name)
     need(
         c.num_devices is None or (isinstance(c.num_devices, int) and c.num_devices >= 1),
         f"num_devices={c.num_devices!r} must be a positive integer or None (every local device)",
@@ -438,7 +347,22 @@ def _validate(c: TrainConfig) -> None:
             f"num_devices={c.num_devices} must divide num_envs={c.num_envs} and the minibatch size "
             f"{c.minibatch_size} (num_envs*unroll_length/num_minibatches); change num_envs or num_devices"
         )
-    _validate_launch(c)
+    for name, sizes in (("policy_hidden", c.policy_hidden), ("value_hidden", c.value_hidden)):
+        widths = all(isinstance(s, int) and s >= 1 for s in sizes)
+        need(widths, f"{name}={sizes!r} must be positive layer widths, e.g. (64, 64)")
+    need(c.episode_length is None or c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1 or None")
+    need(
+        c.minibatch_size >= 2 or not c.normalize_advantages,
+        f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}"
+        " or set normalize_advantages=False",
+    )
+
+
+def _check_host(c: TrainConfig) -> None:
+    """Resuming, evaluation and checkpoints."""
+    need(
+        not c.restart or c.resume is not None, "restart=True starts a resumed run again; pass it with --resume RUN_DIR"
+    )
     for name in ("eval_every", "checkpoint_every"):
         value = getattr(c, name)
         need(isinstance(value, int) and value >= 0, f"{name}={value!r} must be an integer >= 0")
@@ -446,45 +370,10 @@ def _validate(c: TrainConfig) -> None:
         c.checkpoint_minutes >= 0 and math.isfinite(c.checkpoint_minutes),
         f"checkpoint_minutes={c.checkpoint_minutes!r} must be >= 0 (0: no time-based checkpoints), e.g. 10",
     )
-    need(c.learning_rate > 0, f"learning_rate={c.learning_rate} must be > 0, e.g. 3e-4")
-    need(0.0 <= c.gamma <= 1.0, f"gamma={c.gamma} must be in [0, 1], e.g. 0.99")
-    need(0.0 <= c.gae_lambda <= 1.0, f"gae_lambda={c.gae_lambda} must be in [0, 1], e.g. 0.95")
-    for name, example in {"clip_eps": 0.2, "max_grad_norm": 0.5, "adam_eps": 1e-5, "rmsprop_eps": 1e-5}.items():
-        if name in own:
-            need(getattr(c, name) > 0, f"{name}={getattr(c, name)} must be > 0, e.g. {example}")
-    for name in ("vf_coef", "ent_coef", "cg_damping"):
-        if name in own:
-            need(getattr(c, name) >= 0, f"{name}={getattr(c, name)} must be >= 0, e.g. {own[name]}")
-    for name in ("rmsprop_alpha", "line_search_shrink"):
-        if name in own:
-            need(0 < getattr(c, name) < 1, f"{name}={getattr(c, name)} must be in (0, 1), e.g. {own[name]}")
-    if c.algo == "trpo":
-        need(
-            c.target_kl is not None and c.target_kl > 0,
-            f"target_kl={c.target_kl} is TRPO's KL bound and must be > 0, e.g. 0.01",
-        )
-        need(
-            c.kl_reduction in ("mean", "sum"),
-            f"kl_reduction={c.kl_reduction!r} must be 'mean' (sb3-contrib's: the KL averaged over the action "
-            "dimensions too) or 'sum' (the TRPO paper's: summed over them)",
-        )
-    else:
-        need(c.target_kl is None or c.target_kl > 0, f"target_kl={c.target_kl} must be > 0 (e.g. 0.02) or None")
-    need(c.reward_scale > 0, f"reward_scale={c.reward_scale} must be > 0, e.g. 1.0")
-    need(c.reward_clip > 0, f"reward_clip={c.reward_clip} must be > 0 (inf: no clipping), e.g. 10")
-    for name in ("policy_hidden", "value_hidden"):
-        sizes = getattr(c, name)
-        need(
-            all(isinstance(s, int) and s >= 1 for s in sizes),
-            f"{name}={sizes!r} must be positive layer widths, e.g. (64, 64)",
-        )
-    need(c.episode_length is None or c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1 or None")
-    need(
-        c.minibatch_size >= 2 or not c.normalize_advantages,
-        f"minibatch_size={c.minibatch_size} is too small to normalise advantages; lower num_minibatches={c.num_minibatches}"
-        " or set normalize_advantages=False",
-    )
-    # The registry lists the tasks; import lazily so config stays cheap.
+
+
+def _check_task_name(c: TrainConfig) -> None:
+    """The task's name and the physics backend, from the registry alone (nothing is imported)."""
     import envs
 
     try:
@@ -522,22 +411,18 @@ def check_task(c: TrainConfig) -> TrainConfig:
     return c
 
 
-def _validate_launch(c: TrainConfig) -> None:
+def _check_launch(c: TrainConfig) -> None:
     """The multi-process settings (:mod:`ppo_jax.host.distributed`)."""
     if c.num_processes is not None and (not isinstance(c.num_processes, int) or c.num_processes < 1):
         raise ValueError(f"num_processes={c.num_processes!r} must be a positive integer, e.g. 2")
-    if c.process_id is not None:
-        top = f"0 to {c.num_processes - 1}" if c.num_processes else "0 to num_processes-1"
-        if (
-            not isinstance(c.process_id, int)
-            or c.process_id < 0
-            or (c.num_processes and c.process_id >= c.num_processes)
-        ):
-            raise ValueError(
-                f"process_id={c.process_id!r} is out of range"
-                + (f" for num_processes={c.num_processes}" if c.num_processes else "")
-                + f"; give each process its own id from {top}"
-            )
+    n, i = c.num_processes, c.process_id
+    if i is not None and (not isinstance(i, int) or i < 0 or (n and i >= n)):
+        top = f"0 to {n - 1}" if n else "0 to num_processes-1"
+        raise ValueError(
+            f"process_id={i!r} is out of range"
+            + (f" for num_processes={n}" if n else "")
+            + f"; give each process its own id from {top}"
+        )
     if c.coordinator_address is not None:
         host, _, port = c.coordinator_address.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:

@@ -4,7 +4,9 @@ import dataclasses
 import math
 import subprocess
 import sys
+import typing
 
+import jax
 import pytest
 
 from ppo_jax import PRESETS, TrainConfig, preset
@@ -258,18 +260,72 @@ def test_algorithm_defaults_follow_the_algorithm():
     assert TrainConfig.from_json(trpo.to_json()) == trpo
 
 
-def test_every_field_is_traced_static_or_host_side():
-    from ppo_jax import algos
+def test_every_field_declares_its_kind_and_the_lists_are_read_from_it():
+    from ppo_jax.algos.fields import KINDS, kind_of
     from ppo_jax.config import HOST_FIELDS, STATIC_FIELDS, TRACED_FIELDS
 
-    names = [f.name for f in dataclasses.fields(TrainConfig)]
-    groups = [set(TRACED_FIELDS), set(STATIC_FIELDS), set(HOST_FIELDS)]
-    assert sorted(names) == sorted(n for g in groups for n in g)  # each exactly once
-    fields_of = lambda cls: {"anneal_lr" if f.name == "anneal_iterations" else f.name for f in dataclasses.fields(cls)}
-    traced = set().union(*(fields_of(algos.get(a).TracedParams) for a in algos.names()))
+    fields = dataclasses.fields(TrainConfig)
+    by_kind = {kind: tuple(f.name for f in fields if kind_of(f) == kind) for kind in KINDS}
+    assert (by_kind["traced"], by_kind["static"], by_kind["host"]) == (TRACED_FIELDS, STATIC_FIELDS, HOST_FIELDS)
+    assert sorted(f.name for f in fields) == sorted(TRACED_FIELDS + STATIC_FIELDS + HOST_FIELDS)  # each once
+    # a few of each, as docs/USAGE.md names them (traced: learning rate, coefficients, gamma, lambda, KL
+    # bound; compiled: the algorithm, the task, --num-envs, network sizes; host: budget, evaluation, ...)
+    assert {"learning_rate", "vf_coef", "gamma", "gae_lambda", "target_kl", "clip_eps"} <= set(TRACED_FIELDS)
+    assert {"algo", "env", "num_envs", "policy_hidden", "cg_max_steps", "kl_reduction"} <= set(STATIC_FIELDS)
+    assert {"total_timesteps", "eval_every", "checkpoint_every", "output_dir"} <= set(HOST_FIELDS)
+
+
+def test_each_algorithm_traces_the_traced_fields_it_reads():
+    from ppo_jax import algos
+    from ppo_jax.config import TRACED_FIELDS
+
+    traced = set().union(*(algos.get(a).TracedParams.setting_names() for a in algos.names()))
     assert traced == set(TRACED_FIELDS)  # what the algorithms trace, and nothing else
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
     for a in algos.names():
-        assert set(algos.get(a).DEFAULTS) <= set(names)
+        module = algos.get(a)
+        assert set(module.DEFAULTS) <= names
+        own = {f.name for f in dataclasses.fields(module.ConfigFields)}
+        assert own <= set(module.DEFAULTS) and own <= names  # an algorithm's fields are the config's flags
+    assert typing.get_args(typing.get_type_hints(TrainConfig)["algo"]) == algos.names()  # --algo's choices
+
+
+def test_an_algorithm_that_disagrees_with_the_config_is_refused(monkeypatch):
+    """``algos.check_declarations`` (run when ppo_jax.config is imported) on algorithms changed
+    one way each: a traced number missing or of a static field, and a field declared twice."""
+    from flax import struct
+
+    from ppo_jax import algos
+    from ppo_jax.algos import a2c, trpo
+    from ppo_jax.config import OptimisationFields, _RunFields
+
+    own = {*_RunFields.__annotations__, *OptimisationFields.__annotations__, *TrainConfig.__annotations__}
+    algos.check_declarations(TrainConfig, own)  # as they are
+
+    @struct.dataclass
+    class Fewer(a2c.base.TracedParams):  # A2C's traced numbers without rmsprop_alpha
+        vf_coef: jax.Array
+        ent_coef: jax.Array
+        max_grad_norm: jax.Array
+
+    @struct.dataclass
+    class StaticToo(trpo.TracedParams):  # cg_max_steps is static
+        cg_max_steps: jax.Array
+
+    for module, params, pattern in (
+        (a2c, Fewer, r"a2c.TracedParams holds .*, but the traced fields a2c reads are .*'rmsprop_alpha'"),
+        (trpo, StaticToo, r"trpo.TracedParams holds .*'cg_max_steps'"),
+    ):
+        with monkeypatch.context() as m:
+            m.setattr(module, "TracedParams", params)
+            with pytest.raises(TypeError, match=pattern):
+                algos.check_declarations(TrainConfig, own)
+    with monkeypatch.context() as m:
+        m.setattr(trpo, "ConfigFields", a2c.ConfigFields)
+        with pytest.raises(TypeError, match="trpo.ConfigFields declares rmsprop_alpha, which a2c declares too"):
+            algos.check_declarations(TrainConfig, own)
+    with pytest.raises(TypeError, match="ppo.ConfigFields declares clip_eps, which the config declares too"):
+        algos.check_declarations(TrainConfig, own | {"clip_eps"})
 
 
 @pytest.mark.parametrize("platform", ["cpu", "gpu", "tpu"])

@@ -6,6 +6,7 @@ momentum, no centring).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,10 +16,22 @@ from flax import struct
 
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Params, Samples
+from ppo_jax.algos.fields import check_fraction, check_positive, setting
 from ppo_jax.core import losses
 from ppo_jax.core.normalize import RunningStats
 
-#: The config fields A2C reads, at its defaults (SB3's ``A2C``).
+
+@dataclasses.dataclass(frozen=True)
+class ConfigFields:
+    """The config fields only A2C reads (``None`` until the config takes :data:`DEFAULTS`)."""
+
+    rmsprop_alpha: float | None = setting(None, kind="traced")
+    """a2c: RMSprop's smoothing constant (0.99)."""
+    rmsprop_eps: float | None = setting(None, kind="static")
+    """a2c: RMSprop epsilon, added to the root of the mean square (1e-5)."""
+
+
+#: The config fields A2C reads whose default is its own, at those defaults (SB3's ``A2C``).
 DEFAULTS: dict[str, Any] = dict(
     unroll_length=5,
     learning_rate=7e-4,
@@ -30,6 +43,12 @@ DEFAULTS: dict[str, Any] = dict(
     rmsprop_alpha=0.99,
     rmsprop_eps=1e-5,
 )
+
+
+def check(cfg: Any) -> None:
+    """A2C's own settings."""
+    check_fraction(cfg, "rmsprop_alpha", DEFAULTS["rmsprop_alpha"])
+    check_positive(cfg, "rmsprop_eps", DEFAULTS["rmsprop_eps"])
 
 
 @struct.dataclass

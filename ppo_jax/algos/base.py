@@ -1,10 +1,15 @@
 """What the trainer and an algorithm agree on.
 
-An algorithm module (``ppo``, ``a2c``, ``trpo``) provides:
+An algorithm module (``ppo``, ``a2c``, ``trpo``) provides (:class:`Algorithm`):
 
-- ``DEFAULTS``: its defaults of the :class:`~ppo_jax.config.TrainConfig` fields
-  it reads whose default is its own (the config fills them in);
-- ``TracedParams``: a subclass of :class:`TracedParams` with its traced numbers;
+- ``ConfigFields``: a frozen dataclass of the :class:`~ppo_jax.config.TrainConfig`
+  fields only it reads, each declared with its kind (:func:`ppo_jax.algos.fields.setting`)
+  and its ``--help`` docstring; TrainConfig has them as its own (a base class of it);
+- ``DEFAULTS``: its defaults of the config fields it reads whose default is its own
+  (the config fills them in; a field of another algorithm's stays unset);
+- ``check(cfg)``: raises ``ValueError`` for values of its settings it cannot run with;
+- ``TracedParams``: a subclass of :class:`TracedParams` with the traced settings it
+  reads (the config checks on import that these are its traced fields);
 - ``make_learner(ctx) -> Learner``: its optimiser state and its update rule.
 
 The trainer (:mod:`ppo_jax.core.trainer`) does everything else: rollout, values,
@@ -34,7 +39,8 @@ Metrics = dict[str, jax.Array]
 class TracedParams:
     """The traced settings every algorithm reads, as float32 scalars in the train state, so
     one compiled program serves any value. Subclasses add their own fields; :meth:`from_config`
-    fills each field from the config field of the same name."""
+    fills each field from the config field of the same name (``anneal_iterations`` from
+    ``anneal_lr``, :data:`FROM_SETTING`)."""
 
     learning_rate: jax.Array
     gamma: jax.Array
@@ -42,6 +48,11 @@ class TracedParams:
     reward_scale: jax.Array
     reward_clip: jax.Array  # normalised rewards are clipped to +-this (``normalize_rewards``)
     anneal_iterations: jax.Array  # learning rate reaches 0 here; +inf when not annealing
+
+    @classmethod
+    def setting_names(cls) -> tuple[str, ...]:
+        """The config fields these numbers come from."""
+        return tuple(FROM_SETTING.get(f.name, f.name) for f in dataclasses.fields(cls))
 
     @classmethod
     def from_config(cls, cfg: Any) -> TracedParams:
@@ -52,6 +63,10 @@ class TracedParams:
             return jnp.inf if v is None else v  # an unset bound (ppo's target_kl) never binds
 
         return cls(**{f.name: jnp.asarray(value(f.name), jnp.float32) for f in dataclasses.fields(cls)})
+
+
+#: The traced numbers not named as the config field they come from.
+FROM_SETTING = {"anneal_iterations": "anneal_lr"}
 
 
 def current_learning_rate(hp: TracedParams, iteration: jax.Array) -> jax.Array:
@@ -150,10 +165,16 @@ class Learner:
 class Algorithm(Protocol):
     """What an algorithm module provides (``ppo_jax.algos.ppo`` is one)."""
 
+    ConfigFields: type  # the config fields only it reads (a frozen dataclass, a base of TrainConfig)
     DEFAULTS: dict[str, Any]  # its defaults of the config fields whose default is its own
     TracedParams: type[TracedParams]  # its traced numbers
 
     DIVERGENCE_ADVICE: str  # what to try when a run's losses or parameters become non-finite
+
+    def check(self, cfg: Any) -> None:
+        """Raises ``ValueError`` naming the field, the value and one that would work, for a
+        value of its settings it cannot run with (the config checks the fields it declares)."""
+        ...
 
     def make_learner(self, ctx: Context) -> Learner: ...
 

@@ -5,6 +5,7 @@ remaining epochs once an epoch's mean approximate KL exceeds ``target_kl``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 from typing import Any
@@ -16,10 +17,22 @@ from flax import struct
 
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Metrics, Params, Samples
+from ppo_jax.algos.fields import check_positive, setting
 from ppo_jax.core import losses
 from ppo_jax.core.normalize import RunningStats
 
-#: The config fields PPO reads, at its defaults.
+
+@dataclasses.dataclass(frozen=True)
+class ConfigFields:
+    """The config fields only PPO reads (``None`` until the config takes :data:`DEFAULTS`)."""
+
+    clip_eps: float | None = setting(None, kind="traced")
+    """ppo: ratio clip range (and value clip range when ``clip_value``), 0.2."""
+    clip_value: bool | None = setting(None, kind="static")
+    """ppo: clip the value update around the rollout's value predictions (off)."""
+
+
+#: The config fields PPO reads whose default is its own, at those defaults.
 DEFAULTS: dict[str, Any] = dict(
     unroll_length=32,
     num_minibatches=8,
@@ -35,6 +48,11 @@ DEFAULTS: dict[str, Any] = dict(
     target_kl=None,
     adam_eps=1e-5,
 )
+
+
+def check(cfg: Any) -> None:
+    """PPO's own settings (a ``target_kl`` of ``None`` never stops the epochs)."""
+    check_positive(cfg, "clip_eps", DEFAULTS["clip_eps"])
 
 
 @struct.dataclass

@@ -41,6 +41,7 @@ what the zero step here ends in too.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -53,11 +54,33 @@ from jax.flatten_util import ravel_pytree
 
 from ppo_jax.algos import base
 from ppo_jax.algos.base import Context, Learner, Params, Samples
+from ppo_jax.algos.fields import check_fraction, check_non_negative, check_positive_int, need, setting
 from ppo_jax.core import losses
 from ppo_jax.core.normalize import RunningStats
 
-#: The config fields TRPO reads, at its defaults (sb3-contrib's ``TRPO``; the value
-#: function's minibatches are 128 transitions of the default 256 x 32 batch).
+KLReduction = Literal["mean", "sum"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigFields:
+    """The config fields only TRPO reads (``None`` until the config takes :data:`DEFAULTS`)."""
+
+    cg_max_steps: int | None = setting(None, kind="static")
+    """trpo: conjugate-gradient steps toward the natural gradient (15)."""
+    cg_damping: float | None = setting(None, kind="traced")
+    """trpo: damping added to the Fisher matrix (0.1)."""
+    line_search_shrink: float | None = setting(None, kind="traced")
+    """trpo: factor the step shrinks by at each line-search try (0.8)."""
+    line_search_steps: int | None = setting(None, kind="static")
+    """trpo: line-search tries before the step is rejected (10)."""
+    kl_reduction: KLReduction | None = setting(None, kind="static")
+    """trpo: how the trust region's KL (a mean over the samples) treats the action dimensions:
+    ``mean`` averages over them too (sb3-contrib's: the Gaussian's KL divided by the action
+    size), ``sum`` sums them (the TRPO paper's: the whole Gaussian's KL); default ``mean``."""
+
+
+#: The config fields TRPO reads whose default is its own, at those defaults (sb3-contrib's
+#: ``TRPO``; the value function's minibatches are 128 transitions of the default 256 x 32 batch).
 DEFAULTS: dict[str, Any] = dict(
     unroll_length=32,
     num_minibatches=64,
@@ -73,6 +96,23 @@ DEFAULTS: dict[str, Any] = dict(
     line_search_steps=10,
     kl_reduction="mean",
 )
+
+
+def check(cfg: Any) -> None:
+    """TRPO's own settings, and ``target_kl``, which TRPO needs as its trust region's bound."""
+    for name in ("cg_max_steps", "line_search_steps"):
+        check_positive_int(cfg, name)
+    check_non_negative(cfg, "cg_damping", DEFAULTS["cg_damping"])
+    check_fraction(cfg, "line_search_shrink", DEFAULTS["line_search_shrink"])
+    need(
+        cfg.target_kl is not None and cfg.target_kl > 0,
+        f"target_kl={cfg.target_kl} is TRPO's KL bound and must be > 0, e.g. {DEFAULTS['target_kl']}",
+    )
+    need(
+        cfg.kl_reduction in ("mean", "sum"),
+        f"kl_reduction={cfg.kl_reduction!r} must be 'mean' (sb3-contrib's: the KL averaged over the action "
+        "dimensions too) or 'sum' (the TRPO paper's: summed over them)",
+    )
 
 
 @struct.dataclass
@@ -106,9 +146,6 @@ def conjugate_gradient(
     init = (jnp.zeros_like(b), b, b, rr0, rr0 < tol)
     x, _, _, rr, _ = jax.lax.fori_loop(0, steps, body, init)
     return x, rr
-
-
-KLReduction = Literal["mean", "sum"]
 
 
 def kl_divisor(kl_reduction: KLReduction, action_size: int) -> int:
