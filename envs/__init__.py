@@ -76,7 +76,7 @@ def check_backend(backend: str) -> None:
 
 def resolve_backend(backend: str) -> tuple[str, str]:
     """``(backend, why)``: ``"auto"`` becomes ``"native"`` where JAX runs on the CPU (MuJoCo's
-    C engine is several times faster than MJX there) and ``"mjx"`` where it sees an
+    C engine is the faster there: docs/BENCHMARKS.md) and ``"mjx"`` where it sees an
     accelerator (MJX runs on it; the native engine cannot); any other backend is kept.
     Starts JAX's backends, so with several processes call it after ``jax.distributed``."""
     check_backend(backend)
@@ -379,12 +379,15 @@ def make(name: str, backend: str = "mjx", **overrides: Any) -> Env:
     CPU, and Gymnasium's physics exactly) or ``"auto"`` (:func:`resolve_backend`); pure-JAX tasks (``pointmass``) are the
     same on both. A task path is imported here unless it was read from a file and not
     trusted since (:class:`UntrustedTask`, :func:`trust`). Raises ``ValueError`` for an unknown backend, naming the task's
-    valid options for an unknown override, and listing the tasks for an unknown name.
+    valid options for an unknown override, listing the tasks for an unknown name, and saying what
+    to change in a task whose definition cannot work (:meth:`Env.check_definition`, run here).
     """
     backend = resolve_backend(backend)[0]
     check_options(name, overrides)
     cls = get_class(name)
-    return cls(backend=backend, **overrides) if is_mujoco(name) else cls(**overrides)
+    task = cls(backend=backend, **overrides) if is_mujoco(name) else cls(**overrides)
+    task.check_definition()
+    return task
 
 
 __all__ = [

@@ -1,27 +1,17 @@
 """Ant: Gymnasium's ``Ant-v5``, on either physics backend.
 
-Same model file (``ant.xml``, RK4, timestep 0.01), frame skip 5, observation
-``qpos[2:] ++ qvel ++ clip(cfrc_ext[1:], contact_force_range)`` (105 dims; 27 without
-the contact forces, ``include_cfrc_ext_in_observation=False``), reward ``forward +
-healthy - ctrl - contact``, where ``forward`` is the x velocity of the main body (the
-torso's frame, ``xpos``) and ``contact`` the weighted squared sum of the clipped
-``cfrc_ext``. The episode terminates when unhealthy: the torso's z outside
-``healthy_z_range`` (inclusive bounds) or a non-finite position or velocity. Reset
-noise is uniform on qpos and Gaussian on qvel. As in Gymnasium, ``cfrc_ext`` is
-computed (``mj_rnePostConstraint``) after every step but not at reset, where the
-observation has zeros there.
-
-Gymnasium's v5 has no ``use_contact_forces`` (v4's switch): the contact cost is always
-part of the reward, and ``include_cfrc_ext_in_observation`` is what chooses whether
-the forces are observed. The native backend runs the file's solver (Newton 100 / 50,
-pyramidal friction cones) and is Gymnasium's step exactly. MJX runs Newton with 10 / 20
-(line-search) iterations, in float32, and orients each contact's friction pyramid
-otherwise than MuJoCo's C engine (its tangent directions: the C engine turns them with
-the capsule's axis, MJX takes them from the floor's normal), so with the file's pyramidal
-cones the feet's friction forces differ and the two engines part: from Gymnasium's states,
-one step in six differs by up to 1.4 (1 + |x|) on the observation. With elliptic cones on
-both (``cone="elliptic"``, which do not depend on the orientation) they agree as on the
-other tasks (``tests/test_fidelity.py``).
+Same model file (``ant.xml``, RK4, timestep 0.01), frame skip 5, observation ``qpos[2:] ++
+qvel ++ clip(cfrc_ext[1:], contact_force_range)`` (105 dims; 27 with
+``include_cfrc_ext_in_observation=False``; zeros for ``cfrc_ext`` at reset, as in Gymnasium),
+reward ``forward + healthy - ctrl - contact`` (the main body's x velocity, from ``xpos``; the
+contact cost, always in the reward, from the clipped ``cfrc_ext``), termination when unhealthy
+(the torso's z outside ``healthy_z_range``, inclusive, or a non-finite state), reset noise
+uniform on qpos and Gaussian on qvel. The native backend runs the file's solver (Newton 100 /
+50, pyramidal cones) and is Gymnasium's step exactly. MJX runs Newton 10 / 20, in float32, and
+orients each contact's friction pyramid otherwise than the C engine (its tangent directions:
+the C engine turns them with the capsule's axis, MJX takes them from the floor's normal), so
+with pyramidal cones the feet's friction differs and the engines part (docs/TASKS.md); with
+``cone="elliptic"`` on both they agree as on the other tasks (``tests/test_fidelity.py``).
 """
 
 from __future__ import annotations
@@ -29,7 +19,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.mujoco import MujocoEnv
 
@@ -38,8 +27,8 @@ class Ant(MujocoEnv):
     """Walk forward on four legs without flipping over."""
 
     episode_length: int = 1000
-    #: Newton 4 / 8 leaves the feet's frictional contacts unconverged (one-step errors up to 0.3
-    #: against MuJoCo C at the same cone); 10 / 20 converges them (the same numbers as 30 / 60).
+    #: Newton 4 / 8 leaves the feet's frictional contacts unconverged; 10 / 20 converges them
+    #: (docs/BENCHMARKS.md#mjx-solver-settings-speed-and-fidelity).
     mjx_solver = ("newton", 10, 20)
     fields = ("xpos", "cfrc_ext")
     fields_before = ("xpos",)
@@ -76,7 +65,7 @@ class Ant(MujocoEnv):
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
         self._include_cfrc_ext_in_observation = include_cfrc_ext_in_observation
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
     def _contact_forces(self, d: Any, xp: Any) -> Any:
@@ -91,12 +80,12 @@ class Ant(MujocoEnv):
             "distance_from_origin": xp.linalg.norm(d.qpos[..., 0:2], axis=-1),
         }
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         terms = ("x_velocity", "y_velocity", "reward_forward", "reward_ctrl", "reward_contact", "reward_survive")
         return {**self._position_info(d, xp), **{k: zero for k in terms}}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         body = self._main_body
         xy_velocity = (after.xpos[..., body, :2] - before.xpos[..., body, :2]) / self.dt
         x_velocity = xy_velocity[..., 0]
@@ -124,7 +113,7 @@ class Ant(MujocoEnv):
         }
         return reward, terminated, metrics
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 2:] if self._exclude_current_positions_from_observation else d.qpos
         parts = [qpos, d.qvel]
         if self._include_cfrc_ext_in_observation:

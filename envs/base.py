@@ -24,10 +24,10 @@ import numpy as np
 from flax import struct
 
 #: MuJoCo's ``mjMAXVAL``: larger positions or velocities make ``mj_step`` reset the data;
-#: both physics backends treat a step that reaches them as a failed one (see
-#: :class:`envs.mjx.MjxPhysics`), and the observation statistics leave out rows with
-#: larger entries (:func:`ppo_jax.core.normalize.update`). Defined here, where importing it
-#: costs neither MuJoCo nor MJX.
+#: both physics backends treat a step that reaches them as a failed one
+#: (docs/ARCHITECTURE.md#when-a-physics-step-fails), and the observation statistics leave out
+#: rows with larger entries (:func:`ppo_jax.core.normalize.update`). Defined here, where
+#: importing it costs neither MuJoCo nor MJX.
 MAXVAL = 1e10
 
 
@@ -45,8 +45,8 @@ class State:
         keyed by the names Gymnasium uses in its ``info`` dict.
       key: the task's own PRNG key, for tasks with stochastic dynamics.
       truncated: the episode must end without being terminal (bootstrap from
-        ``obs``), ``bool[]``, e.g. where the simulator had to be reset
-        (:class:`envs.native.NativePhysics`); ``None`` for tasks that never do
+        ``obs``), ``bool[]``, e.g. where a physics step failed
+        (docs/ARCHITECTURE.md#when-a-physics-step-fails); ``None`` for tasks that never do
         this. :class:`envs.wrappers.TimeLimit` adds its own time limit to it.
     """
 
@@ -108,6 +108,19 @@ class Env(abc.ABC):
     @property
     def unwrapped(self) -> Env:
         return self
+
+    def check_definition(self) -> None:
+        """Raises ``ValueError``, saying what to change, where the task's definition cannot work
+        (``envs.make`` calls it on every task it builds). Here: the action box, ``action_size``
+        numbers on each side, low <= high; a MuJoCo task checks its hooks too
+        (:meth:`envs.mujoco.MujocoEnv.check_definition`)."""
+        low, high = np.asarray(self.action_low), np.asarray(self.action_high)
+        size = int(self.action_size)
+        if low.shape != (size,) or high.shape != (size,) or not np.all(low <= high):
+            raise ValueError(
+                f"{type(self).__name__}: action_low and action_high must be {size} numbers each (action_size), "
+                f"low <= high; got {low.tolist()} and {high.tolist()}"
+            )
 
 
 class PhysicsView(types.SimpleNamespace):

@@ -5,8 +5,7 @@ Same model file (``half_cheetah.xml``), frame skip 5, observation
 ctrl_cost_weight * |action|^2``, no termination, reset noise uniform on qpos
 and Gaussian on qvel. The native backend runs the file's solver (Newton 100 / 50)
 and is Gymnasium's step exactly; MJX runs Newton with 4 / 8 (line-search)
-iterations by default (the same steps to 1.4e-4, 4x faster; docs/ARCHITECTURE.md, Solver
-settings), in float32.
+iterations by default, in float32 (docs/BENCHMARKS.md#mjx-solver-settings-speed-and-fidelity).
 """
 
 from __future__ import annotations
@@ -14,7 +13,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.mujoco import MujocoEnv
 
@@ -42,14 +40,14 @@ class HalfCheetah(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {"x_position": d.qpos[..., 0], "x_velocity": zero, "reward_forward": zero, "reward_ctrl": zero}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         x_velocity = (after.qpos[..., 0] - before.qpos[..., 0]) / self.dt
         forward_reward = self._forward_reward_weight * x_velocity
         ctrl_cost = self._ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
@@ -62,6 +60,6 @@ class HalfCheetah(MujocoEnv):
         }
         return reward, self._no_termination(after, xp), metrics
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 1:] if self._exclude_current_positions_from_observation else d.qpos
         return xp.concatenate([qpos, d.qvel], axis=-1)

@@ -6,8 +6,8 @@ ctrl`` with the healthy reward paid only while healthy, termination when
 unhealthy (state, z and angle ranges, strict inequalities), reset noise
 uniform on qpos and qvel. The native backend runs the file's solver (Newton
 100 / 50) and is Gymnasium's step exactly; MJX runs Newton with 4 / 8
-(line-search) iterations by default (the same steps to 5e-6, 3x faster;
-docs/ARCHITECTURE.md, Solver settings), in float32.
+(line-search) iterations by default, in float32
+(docs/BENCHMARKS.md#mjx-solver-settings-speed-and-fidelity).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.mujoco import MujocoEnv
 
@@ -53,10 +52,10 @@ class Hopper(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {
             "x_position": d.qpos[..., 0],
@@ -67,7 +66,7 @@ class Hopper(MujocoEnv):
             "reward_survive": zero,
         }
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         x_velocity = (after.qpos[..., 0] - before.qpos[..., 0]) / self.dt
         is_healthy = self._is_healthy(after, xp)
         forward_reward = self._forward_reward_weight * x_velocity
@@ -97,7 +96,7 @@ class Hopper(MujocoEnv):
         healthy_angle = (min_angle < angle) & (angle < max_angle)
         return healthy_state & healthy_z & healthy_angle
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 1:] if self._exclude_current_positions_from_observation else d.qpos
         qvel = xp.clip(d.qvel, -10.0, 10.0)
         return xp.concatenate([qpos, qvel], axis=-1)

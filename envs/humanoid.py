@@ -1,21 +1,17 @@
 """Humanoid and HumanoidStandup: Gymnasium's ``Humanoid-v5`` and
 ``HumanoidStandup-v5``, on either physics backend.
 
-Same model files (``humanoid.xml``, ``humanoidstandup.xml``, RK4), frame skip
-5, the v5 observation (348 dims by default): ``qpos[2:] ++ qvel ++
-cinert[1:] ++ cvel[1:] ++ qfrc_actuator[6:] ++ cfrc_ext[1:]``. As in
-Gymnasium, ``cfrc_ext`` is computed (``mj_rnePostConstraint``) after every step
-but not at reset, so the reset observation has zeros there.
-
-The native backend runs the files' own solver (PGS, 50 iterations) and is
-Gymnasium's step exactly. MJX does not implement PGS, so it runs Newton with
-4 / 8 (line-search) iterations for Humanoid, 10 / 20 for HumanoidStandup, whose
-many floor contacts need more (docs/ARCHITECTURE.md, Solver settings), in float32; contact
-forces, hence ``cfrc_ext`` and the contact/impact cost, depend on the solver and
-differ most from Gymnasium's there.
-Gymnasium's HumanoidStandup code ignores ``uph_cost_weight``; here it scales
-``reward_linup`` (identical at the default 1). The vector info entries
-``tendon_length``/``tendon_velocity`` are not reported.
+Same model files (``humanoid.xml``, ``humanoidstandup.xml``, RK4), frame skip 5, the v5
+observation (348 dims by default): ``qpos[2:] ++ qvel ++ cinert[1:] ++ cvel[1:] ++
+qfrc_actuator[6:] ++ cfrc_ext[1:]``, with zeros for ``cfrc_ext`` at reset, as in Gymnasium.
+The native backend runs the files' own solver (PGS, 50 iterations) and is Gymnasium's step
+exactly. MJX does not implement PGS, so it runs Newton with 4 / 8 (line-search) iterations
+for Humanoid, 10 / 20 for HumanoidStandup, whose many floor contacts need more
+(docs/BENCHMARKS.md#mjx-solver-settings-speed-and-fidelity), in float32; contact forces, hence
+``cfrc_ext`` and the contact/impact cost, depend on the solver and differ most there.
+Gymnasium's HumanoidStandup code ignores ``uph_cost_weight``; here it scales ``reward_linup``
+(identical at the default 1). The vector info entries ``tendon_length``/``tendon_velocity``
+are not reported.
 """
 
 from __future__ import annotations
@@ -23,7 +19,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from envs.mujoco import MujocoEnv
@@ -56,14 +51,14 @@ class _HumanoidBase(MujocoEnv):
         self._include_cfrc_ext_in_observation = include_cfrc_ext_in_observation
         self._body_mass = self.mj_model.body_mass.copy()  # float64, as Gymnasium's
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale)
 
     def _mass_center(self, d: Any, xp: Any) -> Any:
         """x, y of the center of mass (from ``xipos``, as Gymnasium)."""
         return (xp.einsum("b,...bj->...j", self._body_mass, d.xipos) / self._body_mass.sum())[..., 0:2]
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         batch = d.qpos.shape[:-1]
         flat = lambda x: xp.reshape(x, batch + (-1,))  # noqa: E731
         qpos = d.qpos[..., 2:] if self._exclude_current_positions_from_observation else d.qpos
@@ -127,7 +122,7 @@ class Humanoid(_HumanoidBase):
         self._terminate_when_unhealthy = terminate_when_unhealthy
         self._healthy_z_range = healthy_z_range
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {
             **self._position_info(d, xp),
@@ -139,7 +134,7 @@ class Humanoid(_HumanoidBase):
             "reward_contact": zero,
         }
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         xy_velocity = (self._mass_center(after, xp) - self._mass_center(before, xp)) / self.dt
         min_z, max_z = self._healthy_z_range
         is_healthy = (min_z < after.qpos[..., 2]) & (after.qpos[..., 2] < max_z)
@@ -209,11 +204,11 @@ class HumanoidStandup(_HumanoidBase):
         self._impact_cost_weight = impact_cost_weight
         self._impact_cost_range = impact_cost_range
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {**self._position_info(d), "reward_linup": zero, "reward_quadctrl": zero, "reward_impact": zero}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         # Gymnasium's code divides by the physics timestep (not dt, as its docs
         # say) and ignores uph_cost_weight; the weight is applied here (1 = same).
         uph_cost = self._uph_cost_weight * (after.qpos[..., 2] - 0) / float(self.mj_model.opt.timestep)

@@ -36,8 +36,8 @@ class MjxPhysics:
         if qacc_warmstart is not None:
             data = data.replace(qacc_warmstart=jnp.asarray(qacc_warmstart, jnp.float32))
         zero, no = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
-        metrics = {**_float32(task._reset_metrics(data, jnp)), "physics_resets": zero}
-        return State(data, task._get_obs(data, jnp).astype(jnp.float32), zero, no, metrics, key, truncated=no)
+        metrics = {**_float32(task.reset_metrics(data, jnp)), "physics_resets": zero}
+        return State(data, task.observe(data, jnp).astype(jnp.float32), zero, no, metrics, key, truncated=no)
 
     def step(self, state: State, action: jax.Array) -> State:
         task = self.task
@@ -46,16 +46,11 @@ class MjxPhysics:
         data = jax.lax.fori_loop(0, task.frame_skip, lambda _, d: mjx.step(self.model, d), data)
         if self._rne:  # Gymnasium calls mj_rnePostConstraint after every step
             data = mjx.rne_postconstraint(self.model, data)
-        reward, terminated, metrics = task._transition(data0, data, action, jnp)
-        obs = task._get_obs(data, jnp).astype(jnp.float32)
+        reward, terminated, metrics = task.transition(data0, data, action, jnp)
+        obs = task.observe(data, jnp).astype(jnp.float32)
         reward = jnp.asarray(reward, jnp.float32)
-        # A step that left the physics non-finite or beyond mjMAXVAL is undone, as on the
-        # native backend: the state before it, that state's observation (the incoming
-        # state.obs, the last valid one), zero reward, truncated. The truncation bootstraps
-        # from V(last valid observation), not from V of a stand-in such as a zero
-        # observation; a termination would instead teach the value function that a
-        # failure of the simulator is an end with zero future reward, which the policy
-        # did not cause.
+        # A step that leaves the physics non-finite or beyond mjMAXVAL is undone and truncated,
+        # as on native (docs/ARCHITECTURE.md#when-a-physics-step-fails).
         failed = ~(
             jnp.all(jnp.abs(data.qpos) <= MAXVAL)
             & jnp.all(jnp.abs(data.qvel) <= MAXVAL)

@@ -1,47 +1,21 @@
 """Base class of the MuJoCo tasks: a task defined once for both physics backends.
 
-A task is defined once, against a small physics interface, and runs on either
-of two backends (``backend=`` of every MuJoCo task, ``envs.make(name, backend=...)``):
-
-- ``"mjx"`` (:class:`envs.mjx.MjxPhysics`): MuJoCo's JAX port, float32, traced into
-  the program like any JAX code; runs wherever JAX does, GPUs included.
-- ``"native"`` (:class:`envs.native.NativePhysics`): MuJoCo's C engine
-  (``mujoco.batch``, float64) stepped from inside the program through a host
-  callback: several times faster on a CPU, and Gymnasium's physics exactly.
-
-The definition is four functions of a subclass, each written once with the
-array namespace ``xp`` it is given (``jax.numpy`` on MJX, under ``jax.vmap``,
-one environment at a time; ``numpy`` on the native backend, float64, the whole
-batch at once: so they index with ``[..., i]`` and reduce over ``axis=-1``):
-
-- ``_reset_qpos_qvel(key)``: Gymnasium's reset noise, drawn with ``jax.random``
-  on both backends;
-- ``_get_obs(d, xp)``: the observation of the physics data ``d``;
-- ``_reset_metrics(d, xp)``: the metrics (Gymnasium's ``info`` entries) at reset;
-- ``_transition(before, after, action, xp)``: ``(reward, terminated, metrics)``
-  of a step from ``before`` to ``after``, with Gymnasium's expressions in
-  Gymnasium's order, so that on the native backend they round as Gymnasium's do.
-
-``d``, ``before`` and ``after`` have the fields of an ``MjData`` (``qpos``,
-``qvel``, ``ctrl``, and the derived fields the task lists in :attr:`MujocoEnv.fields`;
-``before`` only those in :attr:`MujocoEnv.fields_before`). Like ``mj_step``, a
-step integrates *after* computing the derived quantities (``xpos``, ``cinert``,
-``cvel``, ``qfrc_actuator``, ...), so after a step those describe the start of the
-last substep (with RK4, its fourth stage), on both engines, as in Gymnasium.
-Gymnasium calls ``mj_rnePostConstraint`` after every step; tasks that read
-``cfrc_ext`` get it computed the same way.
-
-The models are Gymnasium's own MJCF files, read from the installed
-``gymnasium`` package, so nothing is copied. The native backend keeps each file's
-own solver settings (Newton 100 / 50; PGS 50 for the humanoids) unless told
-otherwise; MJX cannot run PGS and is slow at the file's settings, so each task
-declares its MJX settings (:attr:`MujocoEnv.mjx_solver`, chosen by measurement:
-docs/ARCHITECTURE.md, Solver settings).
+A task runs on ``backend="mjx"`` (:mod:`envs.mjx`: MuJoCo's JAX port, float32, traced into
+the program, any JAX device) or ``"native"`` (:mod:`envs.native`: MuJoCo's C engine in
+float64 through a host callback, Gymnasium's physics exactly). A :class:`MujocoEnv` subclass
+writes four hooks: :meth:`~MujocoEnv.reset_qpos_qvel` (reset noise, ``jax.random`` on both
+backends), and :meth:`~MujocoEnv.observe`, :meth:`~MujocoEnv.reset_metrics` and
+:meth:`~MujocoEnv.transition`, which compute with the array module ``xp`` they are given:
+``jax.numpy`` on MJX, one environment at a time under ``jax.vmap``; ``numpy`` on native, in
+float64, the whole batch at once (so they index with ``[..., i]`` and reduce over ``axis=-1``).
+The built-in tasks write Gymnasium's expressions in Gymnasium's order, so that on native they
+round as Gymnasium's do. ``envs.make`` checks a definition (:meth:`MujocoEnv.check_definition`).
+The models are Gymnasium's own MJCF files, read from the installed ``gymnasium``; each task
+declares MJX's solver settings (:attr:`MujocoEnv.mjx_solver`; docs/ARCHITECTURE.md#solver-settings).
 """
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Any
 
@@ -97,10 +71,13 @@ class MujocoEnv(Env):
     physics_options: tuple[str, ...] = PHYSICS_OPTIONS
     #: MJX's (solver, iterations, line-search iterations) for this task.
     mjx_solver: tuple[str, int, int] = ("newton", 4, 8)
-    #: Derived ``MjData`` fields that ``_get_obs`` and ``_transition`` read after a step
-    #: (``qpos``, ``qvel`` and ``ctrl`` are always there).
+    #: Derived ``MjData`` fields that :meth:`observe`, :meth:`reset_metrics` and :meth:`transition`
+    #: read (``qpos``, ``qvel`` and ``ctrl`` are always there). As in ``mj_step``, a step integrates
+    #: *after* computing them, so after a step they describe the start of its last substep (with
+    #: RK4, its fourth stage), on both engines, as in Gymnasium; ``cfrc_ext`` is computed after
+    #: every step (``mj_rnePostConstraint``, as Gymnasium calls it) but not at reset.
     fields: tuple[str, ...] = ()
-    #: Derived fields that ``_transition`` reads from the state *before* a step; the native
+    #: Derived fields that :meth:`transition` reads from the state *before* a step; the native
     #: backend carries them in its state from one step to the next.
     fields_before: tuple[str, ...] = ()
     #: MJX only: whether a reset computes the derived quantities (``mjx.forward``). A task whose
@@ -109,8 +86,7 @@ class MujocoEnv(Env):
     #: reset state is the same either way (``tests/test_mjx.py`` checks it), while the
     #: reset state's derived fields (``xpos``, ``cinert``, ...) stay as ``mjx.make_data``
     #: leaves them (zeros). Skipping it takes a second copy of MJX's forward pass out of
-    #: every program that resets, i.e. out of the training chunk: 6.8 s of compiling
-    #: on HalfCheetah (one device, 128 envs; docs/BENCHMARKS.md).
+    #: every program that resets, the training chunk included, which then compiles faster.
     reset_forward: bool = True
 
     def __init__(
@@ -190,10 +166,9 @@ class MujocoEnv(Env):
         Cholesky (MJX's Newton solver factors an ``nv x nv`` matrix per environment)
         splits the batch over XLA's CPU thread pool and waits for it; when every pool
         thread is running a device's program and waits the same way (one PJRT thread
-        per device, ``PJRT_NPROC=1``), the process hangs. Measured on two host devices:
-        HalfCheetah (nv 9) ran with 512 per call and hung with 1024; Humanoid (nv 23)
-        ran with 32 and hung with 256. ``None`` too where JAX runs on an accelerator (the
-        limit is XLA:CPU's; a GPU steps the whole batch in one vmap, as it should).
+        per device, ``PJRT_NPROC=1``), the process hangs (docs/BENCHMARKS.md, Large
+        batches). ``None`` too where JAX runs on an accelerator (the limit is XLA:CPU's;
+        a GPU steps the whole batch in one vmap, as it should).
         """
         if self.backend != "mjx" or jax.default_backend() != "cpu":
             return None
@@ -213,44 +188,44 @@ class MujocoEnv(Env):
         return self.mj_model.actuator_ctrlrange[:, 1].astype(np.float32)
 
     def reset(self, key: jax.Array) -> State:
-        self.checked_definition  # noqa: B018  (once per task, on the host, before the first trace)
         key, key_physics = jax.random.split(key)
-        qpos, qvel = self._reset_qpos_qvel(key_physics)
+        qpos, qvel = self.reset_qpos_qvel(key_physics)
         return self.physics.reset(qpos, qvel, key)
 
     def step(self, state: State, action: jax.Array) -> State:
-        self.checked_definition  # noqa: B018
         return self.physics.step(state, action)
 
-    @functools.cached_property
-    def checked_definition(self) -> bool:
-        """Runs the task's definition once on the host (numpy, the model at ``qpos0``) and
-        raises ``ValueError`` saying what to change where it cannot work on both backends: a
-        field it reads but does not list in :attr:`fields` / :attr:`fields_before` (MJX would
-        give it silently, the native backend cannot), a name that is not an ``MjData`` array,
-        an observation that is not one flat vector per environment, or of another size than
-        a declared ``observation_size``, reset noise of the wrong shape, or metrics that differ
-        between reset and step. ``True`` once passed (cached: the check runs once)."""
+    def check_definition(self) -> None:
+        """Runs the task's hooks once on the host (numpy, the model at ``qpos0``) and raises
+        ``ValueError`` saying what to change where they cannot work on both backends: a hook
+        under its former, private name; a field read but not listed in :attr:`fields` /
+        :attr:`fields_before` (MJX would give it silently, the native backend cannot); a
+        hook that computes with ``jax.numpy`` when given ``numpy``; an observation that is
+        not one flat vector per environment, or of another size than a declared
+        ``observation_size``; reset noise of the wrong shape; or metrics that differ between
+        reset and step. ``envs.make`` calls it on every task it builds."""
+        super().check_definition()
         check_definition(self)
-        return True
 
-    # ---- the task's definition (see the module docstring)
+    # ---- the task's definition, its hooks (see the module docstring)
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """The task's random initial ``(qpos, qvel)`` (Gymnasium's reset noise), float32."""
-        raise NotImplementedError
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The ``(qpos, qvel)`` an episode starts from, drawn from ``key`` with ``jax.random``
+        (Gymnasium's reset noise), float32, on both backends."""
+        raise NotImplementedError(_unwritten(self, "reset_qpos_qvel"))
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
-        """The observation at ``d``."""
-        raise NotImplementedError
+    def observe(self, d: Any, xp: Any) -> Any:
+        """The observation at the physics ``d``: one flat vector per environment."""
+        raise NotImplementedError(_unwritten(self, "observe"))
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
-        """The metrics of the reset state (the same names ``_transition`` reports)."""
-        raise NotImplementedError
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
+        """The metrics at the reset state ``d``: the names :meth:`transition` reports."""
+        raise NotImplementedError(_unwritten(self, "reset_metrics"))
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
-        """``(reward, terminated, metrics)`` of the step from ``before`` to ``after`` under ``action``."""
-        raise NotImplementedError
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
+        """``(reward, terminated, metrics)`` of the step from ``before`` to ``after`` under
+        ``action``; ``metrics`` are per-step numbers named as Gymnasium's ``info`` entries."""
+        raise NotImplementedError(_unwritten(self, "transition"))
 
     # ---- helpers for the definitions
 
@@ -327,8 +302,36 @@ def check_fields(task: MujocoEnv) -> None:
         )
 
 
+#: The hooks' former, private names, and the signatures they have now.
+RENAMED_HOOKS: dict[str, str] = {
+    "_reset_qpos_qvel": "reset_qpos_qvel(self, key)",
+    "_get_obs": "observe(self, d, xp)",
+    "_reset_metrics": "reset_metrics(self, d, xp)",
+    "_transition": "transition(self, before, after, action, xp)",
+}
+
+
+def check_hook_names(cls: type) -> None:
+    """Raises ``ValueError`` naming each hook that ``cls`` (or a class it derives from)
+    defines under its former name, and its name now: the backends call the new names only,
+    so a hook left under the old one would be ignored, or missing."""
+    found = []
+    for old, new in RENAMED_HOOKS.items():
+        owner = next((k for k in cls.__mro__ if old in vars(k)), None)
+        if owner is not None:
+            found.append(f"{owner.__name__} defines {old}: the hook is now {new}; rename it")
+    if found:
+        raise ValueError("\n".join(found))
+
+
+def _unwritten(task: MujocoEnv, hook: str) -> str:
+    """What a base hook that was called says: the task must write it."""
+    return f"{type(task).__name__} does not define the hook {hook} (see envs.mujoco and docs/TASKS.md)"
+
+
 def check_definition(task: MujocoEnv) -> None:
-    """The check of :attr:`MujocoEnv.checked_definition` (raises ``ValueError``)."""
+    """:meth:`MujocoEnv.check_definition` of ``task`` (raises ``ValueError``)."""
+    check_hook_names(type(task))
     who = type(task).__name__
     model = task.mj_model
     data = mujoco.MjData(model)
@@ -341,34 +344,44 @@ def check_definition(task: MujocoEnv) -> None:
     d, before = view(task.fields), view(task.fields_before)
     action = np.zeros((1, model.nu), np.float32)
     try:
-        obs = np.asarray(task._get_obs(d, np))
-        reset_metrics = task._reset_metrics(d, np)
-        reward, terminated, metrics = task._transition(before, d, action, np)
+        outputs = {
+            "observe": task.observe(d, np),
+            "reset_metrics": task.reset_metrics(d, np),
+            "transition": task.transition(before, d, action, np),
+        }
     except AttributeError as err:
         raise ValueError(f"{who}: {err}") from None
+    for hook, out in outputs.items():
+        if any(isinstance(x, jax.Array) for x in jax.tree.leaves(out)):
+            raise ValueError(
+                f"{who}.{hook} computes with jax.numpy when given xp=numpy: write it with the xp it is given "
+                "(xp.concatenate, not jnp.concatenate), so that the native backend computes it in numpy, in float64"
+            )
+    obs, reset_metrics = np.asarray(outputs["observe"]), outputs["reset_metrics"]
+    reward, terminated, metrics = outputs["transition"]
     if obs.ndim != 2 or obs.shape[0] != 1:
         raise ValueError(
-            f"{who}._get_obs must return one flat vector per environment (shape [..., k]: concatenate the parts "
+            f"{who}.observe must return one flat vector per environment (shape [..., k]: concatenate the parts "
             f"along axis=-1); for one environment it returned shape {obs.shape[1:]}"
         )
     declared = getattr(type(task), "observation_size", None)
     if isinstance(declared, int) and declared != obs.shape[-1]:
         raise ValueError(
-            f"{who} declares observation_size = {declared}, but _get_obs returns {obs.shape[-1]} numbers; "
-            "fix one of them (or drop the declaration: the size is read from _get_obs)"
+            f"{who} declares observation_size = {declared}, but observe returns {obs.shape[-1]} numbers; "
+            "fix one of them (or drop the declaration: the size is read from observe)"
         )
     for label, value in (("reward", reward), ("terminated", terminated)):
         if np.size(value) != 1:
             raise ValueError(
-                f"{who}._transition's {label} must be one number per environment, got shape {np.shape(value)[1:]}"
+                f"{who}.transition's {label} must be one number per environment, got shape {np.shape(value)[1:]}"
             )
     if sorted(reset_metrics) != sorted(metrics):
         raise ValueError(
-            f"{who}: _reset_metrics reports {sorted(reset_metrics)} but _transition {sorted(metrics)}; report the same names"
+            f"{who}: reset_metrics reports {sorted(reset_metrics)} but transition {sorted(metrics)}; report the same names"
         )
-    qpos, qvel = jax.eval_shape(task._reset_qpos_qvel, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    qpos, qvel = jax.eval_shape(task.reset_qpos_qvel, jax.ShapeDtypeStruct((2,), jnp.uint32))
     if qpos.shape != (model.nq,) or qvel.shape != (model.nv,):
         raise ValueError(
-            f"{who}._reset_qpos_qvel must return qpos[{model.nq}] and qvel[{model.nv}] (the model's nq and nv), "
+            f"{who}.reset_qpos_qvel must return qpos[{model.nq}] and qvel[{model.nv}] (the model's nq and nv), "
             f"got {qpos.shape} and {qvel.shape}"
         )

@@ -1,46 +1,16 @@
 """The native backend: MuJoCo's C engine, stepped from inside the compiled program.
 
-``envs.make(name, backend="native")`` runs a task's physics on ``mujoco.batch.Batch``
-(many simulations of one model on a C++ thread pool, bit-identical to a loop of
-``mj_step`` at any thread count) through ``jax.pure_callback``: the rollout, GAE and
-the updates stay one XLA program, and each env step of the whole batch is one host
-call. Under ``jax.vmap`` (the trainer's env batch, and any vmap over seeds on top of
-it) the callback is called once with every environment (``vmap_method="broadcast_all"``).
-
-**State is data.** ``State.physics`` is a :class:`NativeState`: each environment's
-``mjSTATE_INTEGRATION`` row (time, qpos, qvel, warm start, controls, ...) as the bytes
-of its float64 numbers (``uint32`` pairs, since JAX runs without float64 here), plus
-the derived fields the task's reward reads from the state before a step
-(:attr:`envs.mujoco.MujocoEnv.fields_before`). The callback loads every row into a
-``Batch``, steps ``frame_skip`` substeps and saves the rows back, so it is a pure
-function of its inputs: the same state and action give the same numbers, whichever
-``Batch`` object or thread count runs them, and checkpoints hold the exact state.
-
-**Exactly Gymnasium.** The model is Gymnasium's file with its own solver settings;
-the task's observation, reward and termination are evaluated on the host in float64
-with Gymnasium's expressions (``envs.mujoco``), then rounded to float32. Tasks that
-observe ``cfrc_ext`` get ``mj_rnePostConstraint`` after the step, as Gymnasium calls
-it; that needs each simulation's whole ``MjData`` after the step, so their batch is
-``persistent`` (one ``MjData`` per simulation), with an arena of :data:`ARENA_BYTES`
-instead of the file's default 14 MiB (the arena's size changes no number; the largest
-use measured on the humanoids is 50 KB).
-
-**Failures are contained.** An environment whose simulation MuJoCo could not step
-(``mujoco.batch.SimulationError``), reset itself (MuJoCo resets data whose
-``qpos``/``qvel``/``qacc`` is NaN or beyond ``mjMAXVAL``, and counts a ``mjWARN_BADQPOS``,
-``mjWARN_BADQVEL`` or ``mjWARN_BADQACC`` warning: read from the batch's per-simulation
-counters, which also catch a blow-up on the first substep from time 0, where the clock
-looks right; the clock jumping back and the bad input are kept as backstops), or left
-non-finite (its state, or its observation or reward once rounded to float32) or with
-``qpos``/``qvel`` beyond ``mjMAXVAL`` (which MuJoCo would reset on the next step) is given back
-at its state before the step, with zero reward, ``truncated`` (the episode ends there and
-the auto-reset starts a new one), and counted in the ``physics_resets`` metric. Its
-observation is that of the state it is rolled back to (the step's incoming
-``State.obs``, substituted in :meth:`NativePhysics.step`), so the truncation bootstraps
-from the value of the last valid observation, not from the value of an arbitrary
-stand-in such as a zero observation. It is a truncation, not a termination: a
-termination would teach the value function that a failure of the simulator is an end
-with zero future reward, which the policy did not cause.
+``envs.make(name, backend="native")`` runs a task's physics on ``mujoco.batch.Batch`` (many
+simulations of one model on a C++ thread pool, bit-identical to a loop of ``mj_step`` at any
+thread count) through ``jax.pure_callback``: one host call per env step of the whole batch
+(``vmap_method="broadcast_all"``, so a ``jax.vmap`` over seeds on top is still one call).
+``State.physics`` is a :class:`NativeState`, each environment's ``mjSTATE_INTEGRATION`` row and
+the task's :attr:`~envs.mujoco.MujocoEnv.fields_before` as the bytes of their float64 numbers,
+so the callback is a pure function of its inputs: the same state and action give the same
+numbers with any ``Batch`` or thread count, and checkpoints hold the exact state. The task's
+hooks run on the host in float64, then round to float32: Gymnasium's step exactly. A step
+that fails or reaches ``mjMAXVAL`` is rolled back and truncated:
+docs/ARCHITECTURE.md#when-a-physics-step-fails.
 """
 
 from __future__ import annotations
@@ -63,7 +33,9 @@ from flax import struct
 
 from envs.base import MAXVAL, PhysicsView, State
 
-#: Arena of each ``MjData`` of a persistent batch (see the module docstring).
+#: Arena of each ``MjData`` of a persistent batch (one ``MjData`` per simulation, which the tasks
+#: that read ``cfrc_ext`` need: ``mj_rnePostConstraint`` reads a simulation's whole ``MjData``
+#: after the step), in place of the file's larger default; its size changes no number.
 ARENA_BYTES = 512 * 1024
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -86,7 +58,8 @@ def default_threads() -> int:
 
 @struct.dataclass
 class NativeState:
-    """One environment's native physics state, exactly (float64 numbers as ``uint32`` pairs).
+    """One environment's native physics state, exactly (float64 numbers as ``uint32`` pairs, as
+    JAX runs without float64).
 
     Attributes:
       integration: ``uint32[2 * nstate]``, the ``mjSTATE_INTEGRATION`` row.
@@ -104,7 +77,7 @@ class NativeState:
 
 def _any_row(bad: np.ndarray) -> np.ndarray:
     """``bool[n]``: the rows of ``bool[n, k]`` with a true entry. Such rows are rare, and one
-    test of the whole array is several times cheaper than a reduction along its short rows."""
+    test of the whole array is cheaper than a reduction along its short rows."""
     return bad.any(1) if bad.any() else np.zeros(len(bad), bool)
 
 
@@ -178,8 +151,8 @@ class NativePhysics:
             vmap_method="broadcast_all",
         )
         integration, before, obs, reward, terminated, failed, metrics = out
-        # A failed step keeps the observation of the state it is rolled back to, so that its
-        # truncation bootstraps from V(last valid observation) (the module docstring).
+        # A failed step keeps the observation of the state it is rolled back to
+        # (docs/ARCHITECTURE.md#when-a-physics-step-fails).
         obs = jnp.where(failed, state.obs, obs)
         return state.replace(
             physics=NativeState(integration, before),
@@ -278,8 +251,8 @@ class NativePhysics:
         if self.rne:  # mj_resetData zeroes it and mj_forward does not compute it
             derived["cfrc_ext"] = np.zeros((n,) + self._shapes["cfrc_ext"])
         d = self._frame(rows, derived)
-        obs = self.task._get_obs(d, np)
-        metrics = self.task._reset_metrics(d, np)
+        obs = self.task.observe(d, np)
+        metrics = self.task.reset_metrics(d, np)
         metrics["physics_resets"] = np.zeros(n)
         return (
             _words(rows).reshape(lead + (-1,)),
@@ -322,17 +295,16 @@ class NativePhysics:
         prev = self._frame(rows, self._unpack_before(before_numbers))
         d = self._frame(new, derived)
         task = self.task
-        reward, terminated, metrics = task._transition(prev, d, action, np)
+        reward, terminated, metrics = task.transition(prev, d, action, np)
         with np.errstate(over="ignore"):  # a float32 overflow is caught below
-            obs = np.asarray(task._get_obs(d, np)).astype(np.float32)
+            obs = np.asarray(task.observe(d, np)).astype(np.float32)
             reward = np.broadcast_to(np.asarray(reward, np.float64), (n,)).astype(np.float32)
         terminated = np.broadcast_to(np.asarray(terminated, bool), (n,)).copy()
         metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (n,)).copy() for k, v in metrics.items()}
         new_before = self._pack_before(d, n)
 
-        # MuJoCo resets a simulation whose qpos, qvel or qacc is NaN or beyond mjMAXVAL, counts a
-        # warning (in `failed` above) and goes on stepping it. Backstops: its clock jumps back
-        # (except on the first substep from time 0), or the input was already bad.
+        # Failed: MuJoCo reset it (a warning counted above, or its clock jumped back) or a number is
+        # bad; rolled back and truncated (docs/ARCHITECTURE.md#when-a-physics-step-fails).
         ts = float(self.model.opt.timestep)
         elapsed = new[:, 0] - rows[:, 0]
         unstable = failed | (np.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)

@@ -5,8 +5,6 @@ A point in the plane with velocity, pushed by a force. It starts uniformly in
 ``reward = 1 - min(|pos|, 1) - ctrl_cost_weight * |action|^2``. Leaving the
 disk of radius ``bound`` terminates the episode, so reward that would have
 followed is lost: terminations and truncations (time limit) both occur.
-
-A random policy scores about 20 per 100-step episode; a good one about 90.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ class Pusher(MujocoEnv):
         self._object = self._body_id("object")
         self._goal = self._body_id("goal")
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_object, key_qvel = jax.random.split(key)
         goal = jnp.zeros(2, jnp.float32)
 
@@ -70,11 +70,11 @@ class Pusher(MujocoEnv):
         qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -0.005, 0.005)
         return qpos, qvel.at[-4:].set(0.0)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {"reward_dist": zero, "reward_ctrl": zero, "reward_near": zero}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         obj = after.xpos[..., self._object, :]
         vec_1 = obj - after.xpos[..., self._tips_arm, :]
         vec_2 = obj - after.xpos[..., self._goal, :]
@@ -85,6 +85,6 @@ class Pusher(MujocoEnv):
         metrics = {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl, "reward_near": reward_near}
         return reward, self._no_termination(after, xp), metrics
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         bodies = [d.xpos[..., b, :] for b in (self._tips_arm, self._object, self._goal)]
         return xp.concatenate([d.qpos[..., :7], d.qvel[..., :7], *bodies], axis=-1)

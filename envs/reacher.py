@@ -6,8 +6,8 @@ reward ``-reward_dist_weight * |fingertip - target| - reward_control_weight *
 |action|^2``, no termination. The goal is uniform on the disk of radius 0.2,
 the same distribution as Gymnasium's rejection sampling, drawn in closed form.
 The native backend runs the file's solver (Newton 100 / 50) and is Gymnasium's
-step exactly; MJX runs Newton with 2 / 4 (line-search) iterations by default
-(the same steps to 1e-6, 2x faster; docs/ARCHITECTURE.md, Solver settings), in float32.
+step exactly; MJX runs Newton with 2 / 4 (line-search) iterations by default, in float32
+(docs/BENCHMARKS.md#mjx-solver-settings-speed-and-fidelity).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class Reacher(MujocoEnv):
         self._fingertip_id = self._body_id("fingertip")
         self._target_id = self._body_id("target")
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_qpos, key_radius, key_angle, key_qvel = jax.random.split(key, 4)
         nq, nv = self.mj_model.nq, self.mj_model.nv
         qpos = self.init_qpos.astype(np.float32) + jax.random.uniform(key_qpos, (nq,), jnp.float32, -0.1, 0.1)
@@ -54,20 +54,20 @@ class Reacher(MujocoEnv):
         qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -0.005, 0.005)
         return qpos, qvel.at[-2:].set(0.0)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {"reward_dist": zero, "reward_ctrl": zero}
 
     def _to_target(self, d: Any) -> Any:
         return d.xpos[..., self._fingertip_id, :] - d.xpos[..., self._target_id, :]
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         reward_dist = -xp.linalg.norm(self._to_target(after), axis=-1) * self._reward_dist_weight
         reward_ctrl = -xp.sum(xp.square(action), axis=-1) * self._reward_control_weight
         reward = reward_dist + reward_ctrl
         return reward, self._no_termination(after, xp), {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl}
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         theta = d.qpos[..., :2]
         parts = [xp.cos(theta), xp.sin(theta), d.qpos[..., 2:], d.qvel[..., :2], self._to_target(d)[..., :2]]
         return xp.concatenate(parts, axis=-1)

@@ -6,7 +6,7 @@ with the constraint solver of one of our tasks, so that a comparison isolates MJ
 ``collect_transitions`` records Gymnasium steps: the physics state before each,
 the action, and what ``env.step`` returned. An MJX task continues from such a
 state with ``task.reset_to(qpos, qvel, qacc_warmstart)``, a native-backend task
-with ``envs.native.state_of(task, data)``.
+with ``task.physics.state_of(data)``.
 """
 
 from __future__ import annotations

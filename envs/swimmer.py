@@ -13,7 +13,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.mujoco import MujocoEnv
 
@@ -41,7 +40,7 @@ class Swimmer(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale)
 
     @staticmethod
@@ -52,12 +51,12 @@ class Swimmer(MujocoEnv):
             "distance_from_origin": xp.linalg.norm(qpos[..., 0:2], axis=-1),
         }
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         info = self._position_info(d.qpos, xp)
         return {**info, "x_velocity": zero, "y_velocity": zero, "reward_forward": zero, "reward_ctrl": zero}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         xy_velocity = (after.qpos[..., 0:2] - before.qpos[..., 0:2]) / self.dt
         forward_reward = self._forward_reward_weight * xy_velocity[..., 0]
         ctrl_cost = self._ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
@@ -71,6 +70,6 @@ class Swimmer(MujocoEnv):
         }
         return reward, self._no_termination(after, xp), metrics
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 2:] if self._exclude_current_positions_from_observation else d.qpos
         return xp.concatenate([qpos, d.qvel], axis=-1)

@@ -1,6 +1,6 @@
 """Walker2d: Gymnasium's ``Walker2d-v5``, on either physics backend.
 
-Same model file (``walker2d_v5.xml``, RK4; v5's file gives both feet friction 0.9),
+Same model file (``walker2d_v5.xml``, RK4; v5's file gives both feet friction 1.9),
 frame skip 4, observation ``qpos[1:] ++ clip(qvel, -10, 10)`` (17 dims), reward
 ``forward + healthy - ctrl`` with the healthy reward paid only while healthy,
 termination when unhealthy (z and angle ranges, strict inequalities), reset noise
@@ -14,7 +14,6 @@ from __future__ import annotations
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from envs.mujoco import MujocoEnv
 
@@ -50,10 +49,10 @@ class Walker2d(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self._uniform_noise(key, self._reset_noise_scale)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {
             "x_position": d.qpos[..., 0],
@@ -64,7 +63,7 @@ class Walker2d(MujocoEnv):
             "reward_survive": zero,
         }
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         x_velocity = (after.qpos[..., 0] - before.qpos[..., 0]) / self.dt
         z, angle = after.qpos[..., 1], after.qpos[..., 2]
         min_z, max_z = self._healthy_z_range
@@ -86,6 +85,6 @@ class Walker2d(MujocoEnv):
         }
         return reward, terminated, metrics
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 1:] if self._exclude_current_positions_from_observation else d.qpos
         return xp.concatenate([qpos, xp.clip(d.qvel, -10.0, 10.0)], axis=-1)

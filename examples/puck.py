@@ -52,7 +52,7 @@ class Puck(MujocoEnv):
         self._puck = self._body_id("puck")
         self._target = self._body_id("target")
 
-    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_puck, key_target = jax.random.split(key)
         puck = jax.random.uniform(key_puck, (2,), jnp.float32, -0.5, 0.5)
         target = jax.random.uniform(key_target, (2,), jnp.float32, -0.8, 0.8)
@@ -61,14 +61,14 @@ class Puck(MujocoEnv):
     def _to_target(self, d: Any) -> Any:
         return (d.xpos[..., self._target, :] - d.xpos[..., self._puck, :])[..., :2]
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         return xp.concatenate([d.qpos[..., :2], d.qvel[..., :2], self._to_target(d)], axis=-1)
 
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
         return {"distance": xp.linalg.norm(self._to_target(d), axis=-1), "reward_dist": zero, "reward_ctrl": zero}
 
-    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+    def transition(self, before: Any, after: Any, action: Any, xp: Any) -> tuple[Any, Any, dict[str, Any]]:
         distance = xp.linalg.norm(self._to_target(after), axis=-1)
         reward_ctrl = -self._ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
         reward = -distance + reward_ctrl

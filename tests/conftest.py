@@ -190,7 +190,7 @@ def _compile_task(name: str, **options: Any) -> CompiledTask:
         traces["start"] += 1  # runs only while JAX traces, i.e. once per compilation
         # env.reset(key) is env.reset_to at the task's random (q, v), with these keys.
         key, key_physics = jax.random.split(key)
-        q, v = env._reset_qpos_qvel(key_physics)
+        q, v = env.reset_qpos_qvel(key_physics)
         pick = lambda x, y: jnp.where(given, x, y)
         return env.reset_to(pick(qpos, q), pick(qvel, v), pick(qacc_warmstart, 0.0), key=key)
 

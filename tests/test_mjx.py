@@ -55,10 +55,11 @@ def test_reset_without_forward_steps_as_with_it(name, compiled_task):
     forward = jax.jit(jax.vmap(lambda d: mjx.forward(env.mjx_model, d).replace(qpos=d.qpos)))
     ref0 = s0.replace(physics=forward(s0.physics))
     assert np.any(ref0.physics.xpos) and np.any(ref0.physics.qfrc_bias)
-    np.testing.assert_array_equal(jax.vmap(env._get_obs)(ref0.physics), s0.obs)
+    np.testing.assert_array_equal(jax.vmap(lambda d: env.observe(d, jnp))(ref0.physics), s0.obs)
     metrics = dict(s0.metrics)
     np.testing.assert_array_equal(metrics.pop("physics_resets"), 0.0)  # the backend's count, not the task's
-    jax.tree.map(np.testing.assert_array_equal, jax.vmap(env._reset_metrics)(ref0.physics), metrics)
+    reset_metrics = jax.vmap(lambda d: env.reset_metrics(d, jnp))(ref0.physics)
+    jax.tree.map(np.testing.assert_array_equal, reset_metrics, metrics)
 
     action = jax.random.uniform(jax.random.PRNGKey(4), (n, env.action_size), minval=-1.0, maxval=1.0)
     s1, ref1 = task.step(s0, action), task.step(ref0, action)  # the same compiled step

@@ -120,7 +120,7 @@ def test_reset_equals_gymnasium(name, native_tasks):
     """Our reset at given ``(qpos, qvel)`` is Gymnasium's ``reset`` then ``set_state`` there."""
     task = native_tasks(name)
     keys = jax.random.split(jax.random.PRNGKey(1), 8)
-    qpos, qvel = jax.device_get(jax.vmap(task._reset_qpos_qvel)(keys))
+    qpos, qvel = jax.device_get(jax.vmap(task.reset_qpos_qvel)(keys))
     ours = jax.device_get(jax.jit(jax.vmap(task.physics.reset))(qpos, qvel, keys))
     env = make_native(name)
     u = env.unwrapped
@@ -195,7 +195,7 @@ def test_a_failed_step_bootstraps_from_its_last_observation():
     env = envs.wrap_for_training(task, n)
     st = jax.jit(env.reset)(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    qpos, qvel = (np.array(x) for x in jax.vmap(task._reset_qpos_qvel)(keys))
+    qpos, qvel = (np.array(x) for x in jax.vmap(task.reset_qpos_qvel)(keys))
     qvel[1:3, 3] = 1e6  # within mjMAXVAL, so the reset keeps it (the observation clips it to 10)
     start = jax.device_get(jax.jit(jax.vmap(task.physics.reset))(qpos, qvel, keys))
     rows, before = start.physics.numbers()
@@ -224,7 +224,7 @@ def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught():
     task = envs.make("halfcheetah", backend="native")
     phys, n, bad = task.physics, 4, 1
     keys = jax.random.split(jax.random.PRNGKey(3), n)
-    qpos, qvel = (np.array(x) for x in jax.vmap(task._reset_qpos_qvel)(keys))
+    qpos, qvel = (np.array(x) for x in jax.vmap(task.reset_qpos_qvel)(keys))
     qvel[bad, 3] = 1e6
     reset, step = jax.jit(jax.vmap(phys.reset)), jax.jit(jax.vmap(task.step))
     s = jax.device_get(reset(qpos, qvel, keys))

@@ -18,6 +18,7 @@ from conftest import REPO, cli
 import envs
 import ppo_jax
 from envs.hopper import Hopper
+from envs.mujoco import MujocoEnv
 
 #: The example task, by the path a user gives on the command line.
 PUCK = str(REPO / "examples" / "puck.py") + ":Puck"
@@ -83,8 +84,8 @@ def test_cli_refuses_an_unknown_id(subprocess_env):
 class _Reads(Hopper):
     """Hopper whose observation also reads body positions, which it does not list in ``fields``."""
 
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
-        return xp.concatenate([super()._get_obs(d, xp), d.xpos[..., 1, :]], axis=-1)
+    def observe(self, d: Any, xp: Any) -> Any:
+        return xp.concatenate([super().observe(d, xp), d.xpos[..., 1, :]], axis=-1)
 
 
 class _Declares(Hopper):
@@ -92,7 +93,7 @@ class _Declares(Hopper):
 
 
 class _Matrix(Hopper):
-    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+    def observe(self, d: Any, xp: Any) -> Any:
         return xp.stack([d.qpos, d.qvel], axis=-2)  # [2, 6]: not one flat vector
 
 
@@ -101,8 +102,61 @@ class _Typo(Hopper):
 
 
 class _Metrics(Hopper):
-    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+    def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         return {"x_position": d.qpos[..., 0]}
+
+
+class _Jnp(Hopper):
+    """Hopper's observation computed with ``jnp`` instead of the ``xp`` it is given: on the native
+    backend it would run in JAX, in float32, inside the host callback."""
+
+    def observe(self, d: Any, xp: Any) -> Any:
+        return jnp.concatenate([d.qpos[..., 1:], jnp.clip(d.qvel, -10.0, 10.0)], axis=-1)
+
+
+class _OldObservation(Hopper):
+    """A Hopper whose observation is written under the former name: without the check the backends
+    would call Hopper's ``observe`` and ignore it."""
+
+    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+        return d.qpos
+
+
+class _OldNames(MujocoEnv):
+    """The example task written to the former, private hook names."""
+
+    def __init__(self, **physics: Any) -> None:
+        super().__init__(str(REPO / "examples" / "puck.xml"), 5, **physics)
+
+    def _reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return jnp.zeros(self.mj_model.nq, jnp.float32), jnp.zeros(self.mj_model.nv, jnp.float32)
+
+    def _get_obs(self, d: Any, xp: Any = jnp) -> Any:
+        return xp.concatenate([d.qpos, d.qvel], axis=-1)
+
+    def _reset_metrics(self, d: Any, xp: Any = jnp) -> dict[str, Any]:
+        return {}
+
+    def _transition(self, before: Any, after: Any, action: Any, xp: Any = jnp) -> tuple[Any, Any, dict[str, Any]]:
+        return xp.zeros(after.qpos.shape[:-1]), xp.zeros(after.qpos.shape[:-1], bool), {}
+
+
+@pytest.fixture
+def make_class():
+    """``envs.make`` of a task class, registered under a name free in the registry and taken out of it
+    after the test (the registry is process-wide: a name left there would change what later tests see)."""
+    registered = []
+
+    def make(cls: type, backend: str) -> envs.Env:
+        name = f"test-tasks-{cls.__name__.strip('_').lower()}-{backend}"
+        assert name not in envs.names()
+        envs.register(name, cls)
+        registered.append(name)
+        return envs.make(name, backend=backend)
+
+    yield make
+    for name in registered:
+        envs._REGISTRY.pop(name, None)  # envs has no public unregister
 
 
 @pytest.mark.parametrize("backend", envs.BACKENDS)
@@ -110,17 +164,37 @@ class _Metrics(Hopper):
     "cls,says",
     [
         (_Reads, "reads the physics field 'xpos', which it does not list: add it to the task's `fields`"),
-        (_Declares, "declares observation_size = 12, but _get_obs returns 11 numbers"),
+        (_Declares, "declares observation_size = 12, but observe returns 11 numbers"),
         (_Matrix, "must return one flat vector per environment .* returned shape \\(2, 6\\)"),
-        (_Metrics, "_reset_metrics reports \\['x_position'\\] but _transition"),
+        (_Metrics, "reset_metrics reports \\['x_position'\\] but transition"),
+        (_Jnp, "_Jnp.observe computes with jax.numpy when given xp=numpy: write it with the xp it is given"),
     ],
 )
-def test_a_definition_that_cannot_work_is_refused_before_it_runs(cls, says, backend):
+def test_a_definition_that_cannot_work_is_refused_when_made(cls, says, backend, make_class):
     """On both backends alike (MJX's data has every field, so without the check a task reading an
-    unlisted one would run on MJX and fail on native), at the first trace of reset or step."""
-    task = cls(backend=backend)
+    unlisted one would run on MJX and fail on native), by ``envs.make``, before anything is traced."""
     with pytest.raises(ValueError, match=says):
-        jax.eval_shape(task.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+        make_class(cls, backend)
+    with pytest.raises(ValueError, match=says):
+        cls(backend=backend).check_definition()  # the same check, called directly
+
+
+@pytest.mark.parametrize("backend", envs.BACKENDS)
+def test_hooks_under_their_former_names_are_refused_naming_the_new_ones(backend, make_class):
+    """A class written to the former, private hook names is refused by ``envs.make`` with each old
+    name and the new one; a subclass of a task that overrides one under its old name too (without
+    the check it would be built, its override silently ignored)."""
+    with pytest.raises(ValueError) as err:
+        make_class(_OldNames, backend)
+    for old, new in [
+        ("_reset_qpos_qvel", "reset_qpos_qvel(self, key)"),
+        ("_get_obs", "observe(self, d, xp)"),
+        ("_reset_metrics", "reset_metrics(self, d, xp)"),
+        ("_transition", "transition(self, before, after, action, xp)"),
+    ]:
+        assert f"_OldNames defines {old}: the hook is now {new}; rename it" in str(err.value)
+    with pytest.raises(ValueError, match=r"^_OldObservation defines _get_obs: the hook is now observe\(self, d, xp\)"):
+        make_class(_OldObservation, backend)
 
 
 def test_a_field_that_is_not_mujocos_is_refused():
