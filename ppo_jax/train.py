@@ -143,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # jax.distributed's shutdown would wait for the lost process until its heartbeat
         # times out (about 100 s) and then abort; there is nothing left to wait for.
         os._exit(1)
-    except KeyboardInterrupt as err:  # saved; the runner said where (128 + the signal, as a shell reports it)
+    except KeyboardInterrupt as err:  # saved; the loop said where (128 + the signal, as a shell reports it)
         return 128 + getattr(err, "signum", 2)
     if result.run_dir is not None and distributed.is_primary():
         print(f"run directory: {result.run_dir}")
