@@ -55,7 +55,7 @@ class Ant(MujocoEnv):
         self._ctrl_cost_weight = ctrl_cost_weight
         self._contact_cost_weight = contact_cost_weight
         self._healthy_reward = healthy_reward
-        self._main_body = self._body_id(main_body) if isinstance(main_body, str) else int(main_body)
+        self._main_body = self.body_id(main_body) if isinstance(main_body, str) else int(main_body)
         if not 0 <= self._main_body < self.mj_model.nbody:
             raise ValueError(f"main_body={main_body!r} is not a body of {xml_file} (it has {self.mj_model.nbody})")
         self._terminate_when_unhealthy = terminate_when_unhealthy
@@ -66,7 +66,7 @@ class Ant(MujocoEnv):
         self._include_cfrc_ext_in_observation = include_cfrc_ext_in_observation
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
+        return self.uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
     def _contact_forces(self, d: Any, xp: Any) -> Any:
         min_value, max_value = self._contact_force_range

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import abc
 import functools
+import os
 import types
 from collections.abc import Mapping
 from typing import Any
@@ -29,6 +30,14 @@ from flax import struct
 #: rows with larger entries (:func:`ppo_jax.core.normalize.update`). Defined here, where
 #: importing it costs neither MuJoCo nor MJX.
 MAXVAL = 1e10
+
+
+def usable_cores() -> int:
+    """The cores this process may use (its CPU affinity where the system has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 @struct.dataclass

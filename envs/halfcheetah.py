@@ -41,7 +41,7 @@ class HalfCheetah(MujocoEnv):
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
+        return self.uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
     def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])
@@ -58,7 +58,7 @@ class HalfCheetah(MujocoEnv):
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
         }
-        return reward, self._no_termination(after, xp), metrics
+        return reward, self.no_termination(after, xp), metrics
 
     def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 1:] if self._exclude_current_positions_from_observation else d.qpos

@@ -52,7 +52,7 @@ class _HumanoidBase(MujocoEnv):
         self._body_mass = self.mj_model.body_mass.copy()  # float64, as Gymnasium's
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale)
+        return self.uniform_noise(key, self._reset_noise_scale)
 
     def _mass_center(self, d: Any, xp: Any) -> Any:
         """x, y of the center of mass (from ``xipos``, as Gymnasium)."""
@@ -224,7 +224,7 @@ class HumanoidStandup(_HumanoidBase):
             "reward_quadctrl": -quad_ctrl_cost,
             "reward_impact": -quad_impact_cost,
         }
-        return reward, self._no_termination(after, xp), metrics
+        return reward, self.no_termination(after, xp), metrics
 
     def _position_info(self, d: Any) -> dict[str, Any]:
         return {

@@ -229,7 +229,7 @@ class MujocoEnv(Env):
 
     # ---- helpers for the definitions
 
-    def _uniform_noise(self, key: jax.Array, scale: float, qvel_normal: bool = False) -> tuple[jax.Array, jax.Array]:
+    def uniform_noise(self, key: jax.Array, scale: float, qvel_normal: bool = False) -> tuple[jax.Array, jax.Array]:
         """``init_qpos`` and ``init_qvel`` plus independent noise: uniform on ``[-scale, scale]``
         on qpos, and on qvel too, or ``scale`` times a standard normal where ``qvel_normal``
         (Gymnasium's HalfCheetah, Ant and InvertedDoublePendulum)."""
@@ -242,15 +242,15 @@ class MujocoEnv(Env):
             qvel = self.init_qvel.astype(np.float32) + jax.random.uniform(key_qvel, (nv,), jnp.float32, -scale, scale)
         return qpos, qvel
 
-    def _body_id(self, name: str) -> int:
+    def body_id(self, name: str) -> int:
         """Index of the body called ``name``."""
-        body_id = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
-        if body_id < 0:
+        index = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if index < 0:
             raise ValueError(f"no body named {name!r}")
-        return int(body_id)
+        return int(index)
 
     @staticmethod
-    def _no_termination(d: Any, xp: Any) -> Any:
+    def no_termination(d: Any, xp: Any) -> Any:
         """``terminated`` of a task that never terminates, shaped like ``d``'s batch."""
         return xp.zeros(d.qpos.shape[:-1], bool)
 

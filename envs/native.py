@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-import os
 import threading
 import types
 from collections.abc import Iterator
@@ -31,7 +30,7 @@ import mujoco.batch
 import numpy as np
 from flax import struct
 
-from envs.base import MAXVAL, PhysicsView, State
+from envs.base import MAXVAL, PhysicsView, State, usable_cores
 
 #: Arena of each ``MjData`` of a persistent batch (one ``MjData`` per simulation, which the tasks
 #: that read ``cfrc_ext`` need: ``mj_rnePostConstraint`` reads a simulation's whole ``MjData``
@@ -46,14 +45,6 @@ _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 _BAD_WARNINGS = np.array(
     [mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC], np.intp
 )
-
-
-def default_threads() -> int:
-    """The cores this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 @struct.dataclass
@@ -94,12 +85,12 @@ class NativePhysics:
 
     Args:
       task: the task; its ``mj_model`` (solver settings included) is simulated.
-      threads: threads of each ``mujoco.batch.Batch`` (``None``: :func:`default_threads`).
+      threads: threads of each ``mujoco.batch.Batch`` (``None``: :func:`envs.base.usable_cores`).
     """
 
     def __init__(self, task: Any, threads: int | None = None):
         self.task = task
-        self.threads = default_threads() if threads is None else int(threads)
+        self.threads = usable_cores() if threads is None else int(threads)
         self.rne = "cfrc_ext" in task.fields
         model = task.mj_model
         if self.rne:  # persistent batch: one MjData per simulation, with a smaller arena

@@ -41,7 +41,7 @@ class InvertedPendulum(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale)
+        return self.uniform_noise(key, self._reset_noise_scale)
 
     def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         return {"reward_survive": xp.zeros_like(d.qpos[..., 0])}
@@ -75,7 +75,7 @@ class InvertedDoublePendulum(MujocoEnv):
         self._reset_noise_scale = reset_noise_scale
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
+        return self.uniform_noise(key, self._reset_noise_scale, qvel_normal=True)
 
     def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])

@@ -48,9 +48,9 @@ class Pusher(MujocoEnv):
         self._reward_near_weight = reward_near_weight
         self._reward_dist_weight = reward_dist_weight
         self._reward_control_weight = reward_control_weight
-        self._tips_arm = self._body_id("tips_arm")
-        self._object = self._body_id("object")
-        self._goal = self._body_id("goal")
+        self._tips_arm = self.body_id("tips_arm")
+        self._object = self.body_id("object")
+        self._goal = self.body_id("goal")
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_object, key_qvel = jax.random.split(key)
@@ -83,7 +83,7 @@ class Pusher(MujocoEnv):
         reward_ctrl = -xp.sum(xp.square(action), axis=-1) * self._reward_control_weight
         reward = reward_dist + reward_ctrl + reward_near
         metrics = {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl, "reward_near": reward_near}
-        return reward, self._no_termination(after, xp), metrics
+        return reward, self.no_termination(after, xp), metrics
 
     def observe(self, d: Any, xp: Any) -> Any:
         bodies = [d.xpos[..., b, :] for b in (self._tips_arm, self._object, self._goal)]

@@ -39,8 +39,8 @@ class Reacher(MujocoEnv):
         super().__init__(xml_file, frame_skip, **physics)
         self._reward_dist_weight = reward_dist_weight
         self._reward_control_weight = reward_control_weight
-        self._fingertip_id = self._body_id("fingertip")
-        self._target_id = self._body_id("target")
+        self._fingertip_id = self.body_id("fingertip")
+        self._target_id = self.body_id("target")
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_qpos, key_radius, key_angle, key_qvel = jax.random.split(key, 4)
@@ -65,7 +65,7 @@ class Reacher(MujocoEnv):
         reward_dist = -xp.linalg.norm(self._to_target(after), axis=-1) * self._reward_dist_weight
         reward_ctrl = -xp.sum(xp.square(action), axis=-1) * self._reward_control_weight
         reward = reward_dist + reward_ctrl
-        return reward, self._no_termination(after, xp), {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl}
+        return reward, self.no_termination(after, xp), {"reward_dist": reward_dist, "reward_ctrl": reward_ctrl}
 
     def observe(self, d: Any, xp: Any) -> Any:
         theta = d.qpos[..., :2]

@@ -41,7 +41,7 @@ class Swimmer(MujocoEnv):
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale)
+        return self.uniform_noise(key, self._reset_noise_scale)
 
     @staticmethod
     def _position_info(qpos: Any, xp: Any) -> dict[str, Any]:
@@ -68,7 +68,7 @@ class Swimmer(MujocoEnv):
             "reward_forward": forward_reward,
             "reward_ctrl": -ctrl_cost,
         }
-        return reward, self._no_termination(after, xp), metrics
+        return reward, self.no_termination(after, xp), metrics
 
     def observe(self, d: Any, xp: Any) -> Any:
         qpos = d.qpos[..., 2:] if self._exclude_current_positions_from_observation else d.qpos

@@ -50,7 +50,7 @@ class Walker2d(MujocoEnv):
         self._exclude_current_positions_from_observation = exclude_current_positions_from_observation
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self._uniform_noise(key, self._reset_noise_scale)
+        return self.uniform_noise(key, self._reset_noise_scale)
 
     def reset_metrics(self, d: Any, xp: Any) -> dict[str, Any]:
         zero = xp.zeros_like(d.qpos[..., 0])

@@ -49,8 +49,8 @@ class Puck(MujocoEnv):
         super().__init__(xml_file, frame_skip, **physics)
         self._ctrl_cost_weight = ctrl_cost_weight
         self._half_width = table_half_width
-        self._puck = self._body_id("puck")
-        self._target = self._body_id("target")
+        self._puck = self.body_id("puck")
+        self._target = self.body_id("target")
 
     def reset_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         key_puck, key_target = jax.random.split(key)

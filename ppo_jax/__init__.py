@@ -38,10 +38,9 @@ def _host_devices() -> int:
     value = _os.environ.get("PPO_JAX_HOST_DEVICES")
     if value:
         return max(1, int(value))
-    try:
-        return len(_os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return _os.cpu_count() or 1
+    from envs.base import usable_cores
+
+    return usable_cores()
 
 
 def _configure_cpu_backend() -> None:
@@ -92,7 +91,7 @@ def __getattr__(name: str):
 
 
 from ppo_jax import algos  # noqa: E402
-from ppo_jax.algos.base import TracedParams as Hyperparams  # noqa: E402
+from ppo_jax.algos.base import TracedParams  # noqa: E402
 from ppo_jax.config import TrainConfig  # noqa: E402
 from ppo_jax.core import gae, losses  # noqa: E402
 from ppo_jax.core.trainer import Trainer, TrainState, make_train, run_keys  # noqa: E402
@@ -107,7 +106,7 @@ __version__ = "0.3.0"
 __all__ = [
     "PRESETS",
     "CheckpointError",
-    "Hyperparams",
+    "TracedParams",
     "TrainConfig",
     "TrainResult",
     "TrainState",
