@@ -1,18 +1,12 @@
 """Training configuration: one frozen dataclass, validated on construction.
 
-Each field declares its kind (:mod:`ppo_jax.algos.fields`), which the lists of each kind are
-read from: **traced** fields (:data:`TRACED_FIELDS`: learning rate, coefficients, gamma,
-lambda, ...) are numbers in the train state, so one compiled program serves every value and
-a resumed run takes new ones; **static** ones (:data:`STATIC_FIELDS`: the algorithm, the
-task, the batch's shape, network sizes, ...) are compiled into the program; **host** ones
-(:data:`HOST_FIELDS`: budget, devices, evaluation, logging, checkpoints) never enter it.
-
-``algo`` picks the update rule (:mod:`ppo_jax.algos`). Each algorithm declares the fields
-only it reads (its ``ConfigFields``, a base class of :class:`TrainConfig`), its defaults
-(``DEFAULTS``: they fill the fields left ``None``; another algorithm's stay unset) and the
-checks of its settings (``check``). Building a config imports no task: :func:`check_task`
-does, as the commands and ``ppo_jax.train`` do before anything compiles. Per-(algorithm,
-task) presets live in :mod:`ppo_jax.presets`.
+Each field declares its kind (:mod:`ppo_jax.algos.fields`: traced, static or host), which
+:data:`TRACED_FIELDS`, :data:`STATIC_FIELDS` and :data:`HOST_FIELDS` are read from. ``algo``
+picks the update rule (:mod:`ppo_jax.algos`); each algorithm declares the fields only it reads
+(its ``ConfigFields``, a base class of :class:`TrainConfig`), its ``DEFAULTS`` (they fill the
+fields left ``None``; another algorithm's stay unset) and its ``check``. Building a config
+imports no task: :func:`check_task` does, as the commands and ``ppo_jax.train`` do before
+anything compiles. Presets live in :mod:`ppo_jax.presets`.
 """
 
 from __future__ import annotations
@@ -386,7 +380,7 @@ def _check_task_name(c: TrainConfig) -> None:
         "env_kwargs threads is an option of the native backend; use --backend native (or auto on a CPU) or drop it",
     )
     need(
-        c.backend != "native" or c.num_devices in (None, 1),
+        c.num_devices in (None, devices_per_process(c)),
         f"num_devices={c.num_devices} with backend='native': the native backend steps every env from one "
         "device with a threaded mujoco.batch (which uses every core); drop --num-devices or use 1",
     )
@@ -432,9 +426,14 @@ def _check_launch(c: TrainConfig) -> None:
             )
     if not (c.distributed_timeout > 0 and math.isfinite(c.distributed_timeout)):
         raise ValueError(f"distributed_timeout={c.distributed_timeout!r} must be > 0 seconds, e.g. 300")
-    per_process = 1 if c.backend == "native" else c.num_devices
-    if c.num_processes and c.num_processes > 1 and per_process is not None:
-        check_device_split(c, c.num_processes, per_process)
+    if c.num_processes and c.num_processes > 1 and devices_per_process(c) is not None:
+        check_device_split(c, c.num_processes, devices_per_process(c))
+
+
+def devices_per_process(c: TrainConfig) -> int | None:
+    """The devices each process splits its envs over where the settings fix it: one on the native
+    backend (its threaded mujoco.batch uses the cores), else ``num_devices`` (``None``: any)."""
+    return 1 if c.backend == "native" else c.num_devices
 
 
 def check_device_split(c: TrainConfig, processes: int, per_process: int) -> None:

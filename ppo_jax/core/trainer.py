@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 import envs
 from ppo_jax import algos
 from ppo_jax.algos.base import Context, Learner, Metrics, Params, Samples, TracedParams, current_learning_rate
-from ppo_jax.config import TrainConfig, check_device_split
+from ppo_jax.config import TrainConfig, check_device_split, devices_per_process
 from ppo_jax.core.gae import compute_gae
 from ppo_jax.core.networks import Networks, make_networks
 from ppo_jax.core.normalize import RunningStats, scale_rewards
@@ -152,25 +152,24 @@ def resolve_devices(cfg: TrainConfig, runs: int = 1) -> tuple[Any, ...]:
     """
     available = jax.local_devices()
     processes = jax.process_count()
-    if cfg.backend == "native":
-        if available[0].platform != "cpu":
-            raise ValueError(
-                f"backend='native' runs MuJoCo's C engine on the host CPU, but JAX runs on "
-                f"{available[0].platform}; use backend='mjx' there"
-            )
-        n = 1
-    elif runs > 1:
-        n = min(len(available), cfg.num_devices or len(available))
+    fixed = devices_per_process(cfg)
+    if cfg.backend == "native" and available[0].platform != "cpu":
+        raise ValueError(
+            f"backend='native' runs MuJoCo's C engine on the host CPU, but JAX runs on "
+            f"{available[0].platform}; use backend='mjx' there"
+        )
+    if runs > 1:
+        n = min(len(available), fixed or len(available))
         while runs % n:
             n -= 1
     else:
-        n = len(available) if cfg.num_devices is None else cfg.num_devices
+        n = len(available) if fixed is None else fixed
         if n > len(available):
             raise ValueError(
                 f"num_devices={n} but only {len(available)} {available[0].platform} devices are visible"
                 f"{' to each process' if processes > 1 else ''}; use num_devices={len(available)} or fewer"
             )
-        if cfg.num_devices is None:  # the largest count that divides the sizes
+        if fixed is None:  # the largest count that divides the sizes
             while n > 1 and (cfg.num_envs % (n * processes) or cfg.minibatch_size % (n * processes)):
                 n -= 1
     # An explicit count that does not divide the sizes is refused by TrainConfig's validation.

@@ -18,7 +18,9 @@ from ppo_jax.host.rundir import open_run_dir, traced_changes
 ProgressFn = Callable[[int, Mapping[str, float]], None]
 
 
-def train_run(cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print) -> TrainResult:
+def train_run(
+    cfg: TrainConfig, progress_fn: ProgressFn | None = None, *, log: Callable[[str], None] = print
+) -> TrainResult:
     """Trains ``cfg`` to ``cfg.total_timesteps`` (continuing ``cfg.resume`` if set).
 
     ``progress_fn(env_steps, metrics)`` is called after every compiled chunk
