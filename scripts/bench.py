@@ -36,62 +36,7 @@ and 65536 MJX humanoids compile on a laptop; ``state_mb``, ``temp_mb``, ``total_
 and ``trainer_compile_s`` its build+trace+lower+compile time. XLA:GPU fuses differently, so
 a GPU's figure differs somewhat; the scaling with the env count is the program's.
 
-Columns (rates are env steps per second of wall time, i.e. ``frame_skip``
-physics steps each; "steady state" means after compiling and one warm-up call):
-
-- ``backend``: the physics (``--backend``; one row per backend and env count). On
-  ``native`` the trainer runs on one device (the ``mujoco.batch`` threads use the
-  cores) and Brax is not run (its trainer is measured on the ``mjx`` rows).
-- ``layout``: the training layout of the row (``--layout``), its settings in the
-  JSON's ``layout_settings`` and in a line printed before the table.
-- ``raw_steps_per_s``: on ``native``, a bare host loop over the task's own
-  ``mujoco.batch.Batch`` (same model, same threads): ``ctrl`` from uniform random
-  actions, ``step(nstep=frame_skip)``, no JAX, no observation, no reward; the
-  ceiling of anything built on that engine. ``raw_jit_steps_per_s`` is the
-  wrapped step below on the native backend (the callback, observation and reward
-  included; ``raw_jit_compile_s``, ``peak_rss_mb_after_raw_jit`` go with it). On
-  ``mjx``: the batched task step under ``jit`` in a ``lax.scan`` of
-  ``cfg.unroll_length`` steps per call, wrapped exactly as the trainer wraps it
-  (``envs.wrap_for_training``: time limit, auto-reset, episode statistics),
-  uniform random actions in the action box, no policy. ``raw_compile_s`` is the
-  lower+compile time of that program. This is the ceiling for any trainer.
-- ``rollout_steps_per_s``: the same scan with actions drawn from our policy
-  (``ppo_jax.core.rollout.make_rollout``: observation normalisation, policy MLP,
-  Gaussian sample, log-probability), i.e. the trainer's data collection alone.
-- ``trainer_steps_per_s``: ``Trainer.chunk`` (``cfg.iterations_per_chunk``
-  full PPO iterations: rollout, GAE, ``update_epochs`` x ``num_minibatches``
-  Adam steps, statistics), ``--iterations`` timed chunk calls of
-  ``cfg.steps_per_chunk`` env steps each. ``trainer_compile_s`` is the time of
-  ``make_train`` (``trainer_build_s``: the task, the networks and a trace of
-  ``init`` for the state's shapes) plus the trace+lower+compile time of the
-  jitted chunk, so that tracing counts, as it does in Brax's number;
-  ``trainer_trace_s``, ``trainer_lower_s`` and ``trainer_xla_compile_s`` split the
-  second part into its stages.
-- ``cpu_over_wall``: process CPU time / wall time over the timed trainer calls
-  (about 1 means one busy core, 2 means two).
-- ``brax_steps_per_s``: ``brax.training.agents.ppo.train.train`` on the same task
-  (through a small ``brax.envs.base.Env`` adapter, wrapped by Brax's own
-  training wrappers) with the same hyperparameters, evaluations off, measured
-  over the training epochs after the first; one Brax epoch is
-  ``cfg.iterations_per_chunk`` training steps of ``num_envs * unroll_length``
-  env steps, i.e. the work of one of our chunks, and ``--iterations`` epochs are
-  timed, so both trainers are timed on the same number of env steps.
-  ``brax_compile_s`` is the first epoch's time minus a steady epoch's time
-  (compile + one epoch of work, minus one epoch of work). Brax is skipped, with
-  the reason in ``brax_skipped``, where it would vmap more than the task's
-  ``max_vmap`` envs per device in one call: XLA:CPU stalls there (see
-  docs/BENCHMARKS.md), so the command would never finish.
-- ``native_over_mjx_trainer``: on a native row, its trainer rate over the mjx row of the
-  same env count measured earlier in the same run (``--backend mjx native``).
-- ``trainer_over_raw`` = trainer / raw (the fraction of the bare env rate the
-  trainer keeps); ``trainer_over_brax`` = trainer / brax (above 1: ours is faster).
-- ``peak_rss_mb``: the process's peak resident memory so far
-  (``getrusage(RUSAGE_SELF).ru_maxrss``), read after the last phase of the row;
-  ``peak_rss_mb_after_{raw,raw_jit,rollout,trainer,brax}`` after each phase. It is a
-  running maximum over the whole process, so a row also carries what earlier
-  rows (and phases) used.
-- ``solver``: the MJX constraint solver as ``solver:iterations:ls_iterations``
-  (``-`` for pure-JAX tasks).
+The columns of each row are described in docs/BENCHMARKS.md, "What bench.py's columns measure".
 
 Our programs are compiled with explicit output placement when there are several
 devices: without it the zero-size leaves of an MJX ``Data`` (``mocap_pos``

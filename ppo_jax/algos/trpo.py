@@ -11,32 +11,8 @@ fitted by Adam: ``update_epochs`` epochs of ``num_minibatches`` minibatches of
 the squared error to the GAE returns. Everything runs inside the compiled
 iteration, as fixed-trip loops.
 
-Which KL (``kl_reduction``). The KL is ``KL(pi_new || pi_old)`` (sb3-contrib's
-order; its Hessian at ``pi_old``, the Fisher matrix, is the same in either
-order), averaged over the samples, and:
-
-- ``"mean"`` (the default): also averaged over the action dimensions, the
-  Gaussian's summed KL divided by the action size ``A``. This is sb3-contrib's:
-  its Gaussian is a per-dimension ``torch.distributions.Normal``, and it takes
-  ``kl_divergence(...).mean()`` over samples and dimensions alike. The trust
-  region, the Fisher-vector product (``F_sum / A``; the damping is added to
-  that) and the line search's KL all use this average, so the bound is on
-  ``KL_sum / A`` and a step is about ``sqrt(A)`` times the ``"sum"`` step.
-- ``"sum"``: the whole diagonal Gaussian's KL, summed over the dimensions, as
-  the TRPO paper bounds it (the paper writes ``KL(pi_old || pi_new)``; the two
-  orders agree to second order in the step).
-
-Left different from sb3-contrib: its conjugate gradient starts at ``1e-4``
-times Gaussian noise, this one at zero (an exact zero gradient then gives a
-zero step); it normalises advantages by the unbiased (``N - 1``) standard
-deviation, this one by the population one (the step does not depend on the
-advantages' scale, but for conjugate gradient's absolute stopping tolerance; the
-logged surrogate, its gain and the gradient norm are ``sqrt(N / (N - 1))`` larger);
-the policy's log-std is clipped to ``[-5, 2]`` (:mod:`ppo_jax.core.networks`), sb3's
-is not; and ``sub_sampling_factor`` has no counterpart (sb3-contrib's default,
-1, is what runs here). sb3-contrib does not guard a non-positive or non-finite
-curvature ``s^T H s``: its step becomes NaN and every try is refused, which is
-what the zero step here ends in too.
+Which KL ``kl_reduction`` bounds, and where this differs from sb3-contrib:
+docs/USAGE.md, "TRPO as computed here".
 """
 
 from __future__ import annotations
