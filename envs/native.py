@@ -1,16 +1,16 @@
 """The native backend: MuJoCo's C engine, stepped from inside the compiled program.
 
-``envs.make(name, backend="native")`` runs a task's physics on ``mujoco.batch.Batch`` (many
+``envs.make(name, backend="native")`` runs a task's physics on MuJoCo's batch API (many
 simulations of one model on a C++ thread pool, bit-identical to a loop of ``mj_step`` at any
-thread count) through ``jax.pure_callback``: one host call per env step of the whole batch
-(``vmap_method="broadcast_all"``, so a ``jax.vmap`` over seeds on top is still one call).
+thread count): one call per env step of the whole batch (``vmap_method="broadcast_all"``, so a
+``jax.vmap`` over seeds on top is still one call). The call is an XLA FFI call
+(:mod:`envs.native_ffi`, the task's hooks then run in XLA in float64) where it builds, else a
+``jax.pure_callback`` into ``mujoco.batch`` (the hooks in numpy); both give the same numbers.
 ``State.physics`` is a :class:`NativeState`, each environment's ``mjSTATE_INTEGRATION`` row and
 the task's :attr:`~envs.mujoco.MujocoEnv.fields_before` as the bytes of their float64 numbers,
-so the callback is a pure function of its inputs: the same state and action give the same
-numbers with any ``Batch`` or thread count, and checkpoints hold the exact state. The task's
-hooks run on the host in float64, then round to float32: Gymnasium's step exactly. A step
-that fails or reaches ``mjMAXVAL`` is rolled back and truncated:
-docs/ARCHITECTURE.md#when-a-physics-step-fails.
+so a step is a pure function of its inputs and checkpoints hold the exact state. The hooks'
+float64 numbers round to float32: Gymnasium's step exactly. A step that fails or reaches
+``mjMAXVAL`` is rolled back and truncated: docs/ARCHITECTURE.md#when-a-physics-step-fails.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import mujoco.batch
 import numpy as np
 from flax import struct
 
+from envs import native_ffi
 from envs.base import MAXVAL, PhysicsView, State, usable_cores
 
 #: Arena of each ``MjData`` of a persistent batch (one ``MjData`` per simulation, which the tasks
@@ -102,45 +103,41 @@ class NativePhysics:
         self.model: mujoco.MjModel = model
         self.nstate = mujoco.mj_stateSize(model, _INTEGRATION)
         size = lambda spec: mujoco.mj_stateSize(model, spec)  # noqa: E731
-        self._qpos = slice(
+        self.qpos_at = slice(
             size(mujoco.mjtState.mjSTATE_TIME), size(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS)
         )
-        self._qvel = slice(self._qpos.stop, self._qpos.stop + model.nv)
+        self.qvel_at = slice(self.qpos_at.stop, self.qpos_at.stop + model.nv)
         data = mujoco.MjData(model)
-        self._shapes = {f: np.shape(getattr(data, f)) for f in (*task.fields, *task.fields_before)}
-        self.nbefore = sum(math.prod(self._shapes[f]) for f in task.fields_before)
-        self._derived = tuple(f for f in task.fields if f != "cfrc_ext")
+        self.field_shapes = {f: np.shape(getattr(data, f)) for f in (*task.fields, *task.fields_before)}
+        self.nbefore = sum(math.prod(self.field_shapes[f]) for f in task.fields_before)
+        self.derived = tuple(f for f in task.fields if f != "cfrc_ext")
         self._pool: dict[int, list[mujoco.batch.Batch]] = {}
         # Each Batch's MjData for mj_rnePostConstraint. Kept here, not in a threading.local:
         # callbacks run on XLA's threads, whose Python thread state (and its thread-locals)
         # is torn down after every call, and an MjData freed there crashes the process.
         self._scratch: dict[int, mujoco.MjData] = {}
         self._lock = threading.Lock()
+        self.call, self.call_why, self.model_key = native_ffi.choose(model)  # XLA FFI, or the Python callback
 
     # ---------------------------------------------------------------- in the program
 
     def reset(self, qpos: jax.Array, qvel: jax.Array, key: jax.Array) -> State:
-        out = jax.pure_callback(
-            self._host_reset,
-            self._reset_shapes,
-            jnp.asarray(qpos, jnp.float32),
-            jnp.asarray(qvel, jnp.float32),
-            vmap_method="broadcast_all",
-        )
+        qpos, qvel = jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)
+        if self.call == "ffi":
+            out = native_ffi.reset(self, qpos, qvel)
+        else:
+            out = jax.pure_callback(self._host_reset, self._reset_shapes, qpos, qvel, vmap_method="broadcast_all")
         integration, before, obs, metrics = out
         zero, no = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
         return State(NativeState(integration, before), obs, zero, no, metrics, key, truncated=no)
 
     def step(self, state: State, action: jax.Array) -> State:
-        physics = state.physics
-        out = jax.pure_callback(
-            self._host_step,
-            self._step_shapes,
-            physics.integration,
-            physics.before,
-            jnp.asarray(action, jnp.float32),
-            vmap_method="broadcast_all",
-        )
+        physics, action = state.physics, jnp.asarray(action, jnp.float32)
+        args = (physics.integration, physics.before, action)
+        if self.call == "ffi":
+            out = native_ffi.step(self, *args)
+        else:
+            out = jax.pure_callback(self._host_step, self._step_shapes, *args, vmap_method="broadcast_all")
         integration, before, obs, reward, terminated, failed, metrics = out
         # A failed step keeps the observation of the state it is rolled back to
         # (docs/ARCHITECTURE.md#when-a-physics-step-fails).
@@ -190,7 +187,7 @@ class NativePhysics:
             b = free.pop() if free else None
         if b is None:
             b = mujoco.batch.Batch(self.model, nsim=nsim, nthread=self.threads, persistent=self.rne)
-            for f in self._derived:  # bound before the first call, so that every call refreshes them
+            for f in self.derived:  # bound before the first call, so that every call refreshes them
                 b.bind(f)
             if self.rne:
                 with self._lock:
@@ -201,26 +198,29 @@ class NativePhysics:
             with self._lock:
                 self._pool[nsim].append(b)
 
-    def _frame(self, rows: np.ndarray, derived: dict[str, np.ndarray]) -> PhysicsView:
-        """The task's view of ``rows`` (``[n, nstate]``) and the derived fields."""
-        return PhysicsView(qpos=rows[:, self._qpos], qvel=rows[:, self._qvel], ctrl=rows[:, self._ctrl], **derived)
+    def frame(self, rows: Any, derived: dict[str, Any]) -> PhysicsView:
+        """The task's view of ``rows`` (``[..., nstate]``) and the derived fields."""
+        return PhysicsView(
+            qpos=rows[..., self.qpos_at], qvel=rows[..., self.qvel_at], ctrl=rows[..., self.ctrl_at], **derived
+        )
 
-    def _pack_before(self, d: PhysicsView, n: int) -> np.ndarray:
-        parts = [np.reshape(getattr(d, f), (n, -1)) for f in self.task.fields_before]
-        return np.concatenate(parts, axis=1) if parts else np.zeros((n, 0))
+    def pack_before(self, d: PhysicsView, lead: tuple[int, ...], xp: Any = np) -> Any:
+        """The task's ``fields_before`` of ``d`` as one row per simulation, ``[*lead, nbefore]``."""
+        parts = [xp.reshape(getattr(d, f), (*lead, -1)) for f in self.task.fields_before]
+        return xp.concatenate(parts, axis=-1) if parts else xp.zeros((*lead, 0))
 
-    def _unpack_before(self, numbers: np.ndarray) -> dict[str, np.ndarray]:
+    def unpack_before(self, numbers: Any) -> dict[str, Any]:
         out, i = {}, 0
         for f in self.task.fields_before:
-            size = math.prod(self._shapes[f])
-            out[f] = numbers[:, i : i + size].reshape((len(numbers),) + self._shapes[f])
+            size = math.prod(self.field_shapes[f])
+            out[f] = numbers[..., i : i + size].reshape(numbers.shape[:-1] + self.field_shapes[f])
             i += size
         return out
 
     def _cfrc_ext(self, b: mujoco.batch.Batch) -> np.ndarray:
         """``mj_rnePostConstraint``'s ``cfrc_ext`` of every simulation after its last call."""
         data = self._scratch[id(b)]
-        out = np.empty((b.nsim,) + self._shapes["cfrc_ext"])
+        out = np.empty((b.nsim,) + self.field_shapes["cfrc_ext"])
         for i in range(b.nsim):
             b.get_data(i, data)
             mujoco.mj_rnePostConstraint(self.model, data)
@@ -238,22 +238,22 @@ class NativePhysics:
             b.qvel[:] = qvel.reshape(n, -1)
             b.forward()
             rows = b.state.copy()
-            derived = {f: b.bind(f).copy() for f in self._derived}
+            derived = {f: b.bind(f).copy() for f in self.derived}
         if self.rne:  # mj_resetData zeroes it and mj_forward does not compute it
-            derived["cfrc_ext"] = np.zeros((n,) + self._shapes["cfrc_ext"])
-        d = self._frame(rows, derived)
+            derived["cfrc_ext"] = np.zeros((n,) + self.field_shapes["cfrc_ext"])
+        d = self.frame(rows, derived)
         obs = self.task.observe(d, np)
         metrics = self.task.reset_metrics(d, np)
         metrics["physics_resets"] = np.zeros(n)
         return (
             _words(rows).reshape(lead + (-1,)),
-            _words(self._pack_before(d, n)).reshape(lead + (-1,)),
+            _words(self.pack_before(d, (n,))).reshape(lead + (-1,)),
             np.asarray(obs, np.float32).reshape(lead + (-1,)),
             {k: np.broadcast_to(np.asarray(v, np.float32), (n,)).reshape(lead) for k, v in metrics.items()},
         )
 
     @functools.cached_property
-    def _ctrl(self) -> slice:
+    def ctrl_at(self) -> slice:
         """Where ``ctrl`` sits in an integration row."""
         S = mujoco.mjtState
         start = mujoco.mj_stateSize(
@@ -280,11 +280,11 @@ class NativePhysics:
                 failed[np.asarray(err.ids)] = True
             failed |= _any_row(b.warning[:, _BAD_WARNINGS, 1] != 0)  # MuJoCo reset the simulation
             new = b.state.copy()
-            derived = {f: b.bind(f).copy() for f in self._derived}
+            derived = {f: b.bind(f).copy() for f in self.derived}
             if self.rne:
                 derived["cfrc_ext"] = self._cfrc_ext(b)
-        prev = self._frame(rows, self._unpack_before(before_numbers))
-        d = self._frame(new, derived)
+        prev = self.frame(rows, self.unpack_before(before_numbers))
+        d = self.frame(new, derived)
         task = self.task
         reward, terminated, metrics = task.transition(prev, d, action, np)
         with np.errstate(over="ignore"):  # a float32 overflow is caught below
@@ -292,14 +292,14 @@ class NativePhysics:
             reward = np.broadcast_to(np.asarray(reward, np.float64), (n,)).astype(np.float32)
         terminated = np.broadcast_to(np.asarray(terminated, bool), (n,)).copy()
         metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (n,)).copy() for k, v in metrics.items()}
-        new_before = self._pack_before(d, n)
+        new_before = self.pack_before(d, (n,))
 
         # Failed: MuJoCo reset it (a warning counted above, or its clock jumped back) or a number is
         # bad; rolled back and truncated (docs/ARCHITECTURE.md#when-a-physics-step-fails).
         ts = float(self.model.opt.timestep)
         elapsed = new[:, 0] - rows[:, 0]
         unstable = failed | (np.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)
-        q = slice(self._qpos.start, self._qvel.stop)
+        q = slice(self.qpos_at.start, self.qvel_at.stop)
         unstable |= _any_row(~(np.abs(rows[:, q]) <= MAXVAL)) | _any_row(~(np.abs(new[:, q]) <= MAXVAL))
         unstable |= _any_row(~np.isfinite(new)) | _any_row(~np.isfinite(obs)) | ~np.isfinite(reward)
         if unstable.any():  # rolled back; step() gives back the observation of the state before
@@ -329,4 +329,4 @@ class NativePhysics:
         row = np.empty(self.nstate)
         mujoco.mj_getState(self.model, data, row, _INTEGRATION)
         d = types.SimpleNamespace(**{f: getattr(data, f) for f in self.task.fields_before})
-        return NativeState(_words(row), _words(self._pack_before(d, 1)[0]))
+        return NativeState(_words(row), _words(self.pack_before(d, (1,))[0]))

@@ -6,12 +6,18 @@ exact MuJoCo state Gymnasium holds before a step (``envs.native.NativePhysics.st
 and the same float32 action, one compiled native step of the whole batch must give what
 ``gymnasium.make("<Task>-v5").step`` returned, bit for bit at our float32 outputs
 (observation, reward, every reward term and scalar ``info`` entry, termination), and the
-very same float64 state Gymnasium is left in.
+very same float64 state Gymnasium is left in. Both ways of calling MuJoCo are held to it: the
+XLA FFI call (the default) and the Python callback (``PPO_JAX_NATIVE_CALL=callback``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
+import sys
 import types
+from typing import Any
 
 import gymnasium
 import jax
@@ -28,6 +34,9 @@ from envs.native import NativeState
 from envs.reference import make_native
 
 TASKS = list(envs.GYMNASIUM_IDS)
+#: The native backend's two ways of calling MuJoCo (envs.native_ffi.choose); the callback's
+#: runs of the per-task tests are in the slow tier.
+CALLS = tiered(["ffi", "callback"], default=("ffi",))
 SAMPLES = 64
 STRIDE = 3
 #: Tasks whose samples include terminating steps (the Ant's random actions rarely tip it over).
@@ -75,21 +84,43 @@ def _gymnasium_steps(name: str, task) -> tuple[list, list, list, list]:
     return before, actions, outputs, after
 
 
+@contextlib.contextmanager
+def calling(call: str):
+    """Native tasks made inside call MuJoCo by ``call`` (``ffi`` or ``callback``)."""
+    old = os.environ.get("PPO_JAX_NATIVE_CALL")
+    os.environ["PPO_JAX_NATIVE_CALL"] = call
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["PPO_JAX_NATIVE_CALL"]
+        else:
+            os.environ["PPO_JAX_NATIVE_CALL"] = old
+
+
+def make(name: str, call: str = "ffi") -> envs.Env:
+    with calling(call):
+        task = envs.make(name, backend="native")
+    assert task.physics.call == call, task.physics.call_why
+    return task
+
+
 @pytest.fixture(scope="module")
 def native_tasks():
-    cache: dict[str, envs.Env] = {}
+    cache: dict[tuple[str, str], envs.Env] = {}
 
-    def get(name: str) -> envs.Env:
-        if name not in cache:
-            cache[name] = envs.make(name, backend="native")
-        return cache[name]
+    def get(name: str, call: str = "ffi") -> envs.Env:
+        if (name, call) not in cache:
+            cache[name, call] = make(name, call)
+        return cache[name, call]
 
     return get
 
 
+@pytest.mark.parametrize("call", CALLS)
 @pytest.mark.parametrize("name", TASKS)
-def test_one_step_equals_gymnasium_bit_for_bit(name, native_tasks):
-    task = native_tasks(name)
+def test_one_step_equals_gymnasium_bit_for_bit(name, call, native_tasks):
+    task = native_tasks(name, call)
     reference = gymnasium.make(envs.gymnasium_id(name)).unwrapped.model.opt
     assert (task.mj_model.opt.solver, task.iterations, task.ls_iterations) == (
         reference.solver,
@@ -115,10 +146,11 @@ def test_one_step_equals_gymnasium_bit_for_bit(name, native_tasks):
         assert out.terminated.any(), "the samples include terminating steps"
 
 
+@pytest.mark.parametrize("call", CALLS)
 @pytest.mark.parametrize("name", TASKS)
-def test_reset_equals_gymnasium(name, native_tasks):
+def test_reset_equals_gymnasium(name, call, native_tasks):
     """Our reset at given ``(qpos, qvel)`` is Gymnasium's ``reset`` then ``set_state`` there."""
-    task = native_tasks(name)
+    task = native_tasks(name, call)
     keys = jax.random.split(jax.random.PRNGKey(1), 8)
     qpos, qvel = jax.device_get(jax.vmap(task.reset_qpos_qvel)(keys))
     ours = jax.device_get(jax.jit(jax.vmap(task.physics.reset))(qpos, qvel, keys))
@@ -150,17 +182,18 @@ def test_same_numbers_at_any_thread_count():
     jax.tree.map(np.testing.assert_array_equal, run(one), run(three))
 
 
-def test_an_unstable_simulation_is_contained():
+@pytest.mark.parametrize("call", ["ffi", "callback"])
+def test_an_unstable_simulation_is_contained(call):
     """A blown-up environment ends its episode (truncated) at its last state, is counted, and
     leaves the batch's other environments as they would have been."""
-    task = envs.make("hopper", backend="native")
+    task = make("hopper", call)
     keys = jax.random.split(jax.random.PRNGKey(2), 4)
     s = jax.jit(jax.vmap(task.reset))(keys)
     s = s.replace(physics=jax.device_get(s.physics))
     rows, before = s.physics.numbers()
     bad = rows.copy()
-    bad[1, task.physics._qvel] = 1e30  # MuJoCo resets such a simulation, with a warning
-    bad[2, task.physics._qpos.start] = np.nan
+    bad[1, task.physics.qvel_at] = 1e30  # MuJoCo resets such a simulation, with a warning
+    bad[2, task.physics.qpos_at.start] = np.nan
     broken = s.replace(physics=NativeState(bad.view(np.uint32), before.view(np.uint32)))
     action = jnp.full((4, 3), 0.5)
     step = jax.jit(jax.vmap(task.step))
@@ -185,12 +218,13 @@ def test_an_unstable_simulation_is_contained():
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
 
 
-def test_a_failed_step_bootstraps_from_its_last_observation():
+@pytest.mark.parametrize("call", ["ffi", "callback"])
+def test_a_failed_step_bootstraps_from_its_last_observation(call):
     """Through the training wrappers: environments whose physics fails (reset states whose thigh
     spins at 1e6 rad/s: MuJoCo resets them on the first substep, mjWARN_BADQACC; one at time 0,
     one mid-episode, whose clock then jumps back) are counted, truncated, and their ``final_obs``
     is their observation before the step, so GAE bootstraps from V(last valid observation), never V(0)."""
-    task = envs.make("hopper", backend="native")
+    task = make("hopper", call)
     n = 4
     env = envs.wrap_for_training(task, n)
     st = jax.jit(env.reset)(jax.random.PRNGKey(0))
@@ -216,12 +250,13 @@ def test_a_failed_step_bootstraps_from_its_last_observation():
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
 
 
-def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught():
+@pytest.mark.parametrize("call", ["ffi", "callback"])
+def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught(call):
     """A reset state (time 0) whose velocity is within mjMAXVAL but whose first substep's ``qacc``
     is not: MuJoCo resets it there, so its clock and numbers look right afterwards and only
     MuJoCo's warning counter shows it. It is counted and rolled back; its neighbours in the
     batch get exactly what they get when stepped without it; the counters do not carry over."""
-    task = envs.make("halfcheetah", backend="native")
+    task = make("halfcheetah", call)
     phys, n, bad = task.physics, 4, 1
     keys = jax.random.split(jax.random.PRNGKey(3), n)
     qpos, qvel = (np.array(x) for x in jax.vmap(task.reset_qpos_qvel)(keys))
@@ -264,16 +299,19 @@ def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught():
     # nothing is counted, the old warning does not count again.
     healthy = jax.device_get(jax.jit(jax.vmap(task.reset))(keys))
     again = jax.device_get(step(healthy, action))
-    assert len(phys._pool[n]) == 1
+    if call == "callback":
+        assert len(phys._pool[n]) == 1
     assert not again.truncated.any() and not again.metrics["physics_resets"].any()
 
 
-def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
+@pytest.mark.parametrize("call", ["ffi", "callback"])
+def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset(call):
     """The humanoids' persistent batch (one MjData per simulation) resets N environments and then,
     as in training, steps the same N: bit for bit what a fresh task (whose pool has never reset
     N simulations) gives from the same states, and what Gymnasium's ``Humanoid-v5`` gives; and
-    after resetting other states it steps mid-episode ones as it did before."""
-    task = envs.make("humanoid", backend="native")
+    after resetting other states it steps mid-episode ones as it did before. (The FFI call's
+    batches are pooled per model in the library: its fresh task is the callback's.)"""
+    task = make("humanoid", call)
     phys, n, steps = task.physics, 5, 3
     assert phys.rne and "cfrc_ext" in task.fields
     keys = jax.random.split(jax.random.PRNGKey(6), n)
@@ -291,24 +329,24 @@ def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
         return start, out
 
     start, ours = rollout()
-    (pooled,) = phys._pool[n]  # the one Batch of n simulations: it did the reset and every step
-    assert pooled.persistent and pooled.nsim == n
-
-    fresh = envs.make("humanoid", backend="native")
+    fresh = make("humanoid", "callback")
     assert n not in fresh.physics._pool
+    if call == "callback":
+        (pooled,) = phys._pool[n]  # the one Batch of n simulations: it did the reset and every step
+        assert pooled.persistent and pooled.nsim == n
     s = start
     fresh_step = jax.jit(jax.vmap(fresh.step))
     for t, a in enumerate(actions):
         s = jax.device_get(fresh_step(s, a))
         for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(ours[t])[0], jax.tree.leaves(s), strict=True):
             np.testing.assert_array_equal(x, y, err_msg=f"step {t}: {jax.tree_util.keystr(path)}")
-    assert n in fresh.physics._pool and fresh.physics._pool[n][0] is not pooled
+    assert n in fresh.physics._pool and (call == "ffi" or fresh.physics._pool[n][0] is not pooled)
 
     # As in training, where the auto-reset's refresh resets the pool's states between two steps of
     # the running ones: the pooled batch resets N other states, then steps mid-episode ones.
     jax.block_until_ready(reset(jax.random.split(jax.random.PRNGKey(8), n)))
     again = jax.device_get(step(ours[1], actions[2]))
-    assert phys._pool[n] == [pooled]
+    assert call == "ffi" or phys._pool[n] == [pooled]
     jax.tree.map(np.testing.assert_array_equal, again, ours[2])
 
     # Gymnasium's Humanoid-v5 from the same reset states.
@@ -318,7 +356,7 @@ def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     for i in range(n):
         env.reset(seed=i)
-        u.set_state(rows[i, phys._qpos], rows[i, phys._qvel])
+        u.set_state(rows[i, phys.qpos_at], rows[i, phys.qvel_at])
         for t, a in enumerate(actions):
             obs, reward, terminated, _, _ = env.step(a[i])
             row = np.empty(mujoco.mj_stateSize(u.model, spec))
@@ -333,8 +371,8 @@ def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset():
 
 def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
     """``jax.vmap`` over seeds of a batched native env: one host call steps every seed's envs,
-    and each seed's numbers are those of stepping it alone."""
-    task = envs.make("halfcheetah", backend="native")
+    and each seed's numbers are those of stepping it alone (the callback's calls counted)."""
+    task = make("halfcheetah", "callback")
     env = envs.wrap_for_eval(task, 3)
     calls: list[int] = []
     host_step = task.physics._host_step
@@ -352,6 +390,79 @@ def test_vmap_over_seeds_steps_all_in_one_call(monkeypatch):
     for i in range(2):
         alone = jax.device_get(one_seed(keys[i]))
         np.testing.assert_array_equal(both.obs[i], alone.obs)
+
+
+def _rollout(task: envs.Env, n: int = 4, steps: int = 20) -> list[Any]:
+    """Every state of a rollout through the training wrappers from seed 0, with uniform actions
+    drawn up to 1.5 times the action box (the task clips nothing; Gymnasium does not either)."""
+    env = envs.wrap_for_training(task, n)
+    state, step = jax.jit(env.reset)(jax.random.PRNGKey(0)), jax.jit(env.step)
+    rng = np.random.default_rng(0)
+    out = [jax.device_get(state)]
+    for _ in range(steps):
+        action = rng.uniform(1.5 * task.action_low, 1.5 * task.action_high, (n, task.action_size))
+        state = step(state, jnp.asarray(action, jnp.float32))
+        out.append(jax.device_get(state))
+    return out
+
+
+@pytest.mark.parametrize("name", tiered(["ant", "reacher", "humanoid"], default=("ant",)))
+def test_the_ffi_call_steps_as_the_callback_does(name):
+    """The XLA FFI call and the task's hooks in XLA give the callback's numbers (numpy's, on the
+    host) to the bit, in every leaf of the training state: the Ant reads ``cfrc_ext`` from a
+    persistent batch, and its 8-dimensional control cost is a float32 sum numpy adds pairwise."""
+    ffi, callback = _rollout(make(name, "ffi")), _rollout(make(name, "callback"))
+    for t, (a, b) in enumerate(zip(ffi, callback, strict=True)):
+        for (path, x), y in zip(jax.tree_util.tree_flatten_with_path(a)[0], jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t}: {jax.tree_util.keystr(path)}")
+
+
+def test_the_ffi_step_of_a_vmap_over_seeds_is_one_call():
+    """``jax.vmap`` over seeds of a batched native env compiles to one FFI call per step."""
+    task = make("halfcheetah", "ffi")
+    env = envs.wrap_for_eval(task, 3)
+    action = jnp.full((3, 6), 0.3)
+    hlo = jax.jit(jax.vmap(lambda k: env.step(env.reset(k), action))).lower(jax.random.split(jax.random.PRNGKey(0), 2))
+    text = hlo.as_text()
+    assert text.count("custom_call @ppo_native_step(") == 1, "one step call for both seeds' envs"
+    assert text.count("custom_call @ppo_native_reset(") == 1
+
+
+def test_without_a_compiler_the_native_backend_calls_back_and_says_why(tmp_path, subprocess_env):
+    """Where the FFI library cannot be built, the native backend steps through the Python
+    callback, and a run's log says so and why."""
+    script = (
+        "import ppo_jax, envs\n"
+        "task = envs.make('hopper', backend='native')\n"
+        "print(task.physics.call, '|', task.physics.call_why)\n"
+        "cfg = ppo_jax.TrainConfig(env='hopper', backend='native', num_envs=4, unroll_length=8, num_minibatches=1,\n"
+        "    update_epochs=1, iterations_per_chunk=1, total_timesteps=32, num_eval_envs=2, output_dir=None,\n"
+        "    progress=False)\n"
+        "ppo_jax.train(cfg)\n"
+    )
+    env = {**subprocess_env, "CXX": str(tmp_path / "no-such-c++"), "PPO_JAX_CACHE": str(tmp_path / "cache")}
+    env.pop("PPO_JAX_NATIVE_CALL", None)
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    call, why = done.stdout.splitlines()[0].split(" | ")
+    assert call == "callback" and "no-such-c++" in why and "cannot run" in why, done.stdout
+    assert "native physics: a Python callback (the XLA FFI call is unavailable" in done.stdout, done.stdout[-2000:]
+
+
+@pytest.mark.slow
+def test_a_chunk_of_training_is_the_same_on_both_calls(tmp_path):
+    """A run's metrics.csv, every cell but the clock, is the same on the FFI call and the callback."""
+    from conftest import NATIVE_TINY
+
+    rows = {}
+    for call in ("ffi", "callback"):
+        with calling(call):
+            cfg = ppo_jax.TrainConfig(**{**NATIVE_TINY, "env": "hopper", "output_dir": str(tmp_path / call)})
+            result = ppo_jax.train(cfg)
+        rows[call] = {k: v for k, v in result.metrics.items() if not k.endswith("_s")}
+    assert rows["ffi"].keys() == rows["callback"].keys()
+    for k in rows["ffi"]:
+        np.testing.assert_array_equal(rows["ffi"][k], rows["callback"][k], err_msg=k)
 
 
 @pytest.mark.parametrize("backend", tiered(list(envs.BACKENDS), default=("native",)))

@@ -85,6 +85,7 @@ class Program:
     group: int
     chunk: Any  # jitted, state donated
     evaluate: Any  # jitted: (policy params, obs stats, key(s)) -> EvalEpisodes
+    physics: str = ""  # how the native backend calls MuJoCo, and why (empty for other physics)
 
     @property
     def devices_per_run(self) -> int:
@@ -152,18 +153,27 @@ class Program:
 
     def _message(self, chunk_s: float, eval_s: float) -> str:
         cfg, n_dev = self.trainer.config, len(self.devices)
+        physics = f"; native physics: {self.physics}" if self.physics else ""
         if self.k > 1:
             return (
                 f"{self.k} runs of {cfg.env} ({cfg.algo}): compiled in {chunk_s:.1f}s ({cfg.num_envs} envs x "
-                f"{cfg.unroll_length} steps per run, {n_dev} device(s), runs vmapped {self.group} at a time)"
+                f"{cfg.unroll_length} steps per run, {n_dev} device(s), runs vmapped {self.group} at a time{physics})"
             )
         return (
             f"{cfg.env} ({cfg.algo}): compiled the training chunk in {chunk_s:.1f}s and the evaluator in "
             f"{eval_s:.1f}s ({cfg.num_envs} envs x {cfg.unroll_length} steps, "
             f"{cfg.iterations_per_chunk} iterations per chunk"
             f"{f', on {n_dev} devices' if n_dev > 1 else ''}"
-            f"{f' of {jax.process_count()} processes' if jax.process_count() > 1 else ''})"
+            f"{f' of {jax.process_count()} processes' if jax.process_count() > 1 else ''}{physics})"
         )
+
+
+def _physics_of(task: Any) -> str:
+    """How a native task's physics is called, and why; empty for other physics."""
+    physics = getattr(task, "physics", None)
+    if getattr(physics, "call", None) is None:
+        return ""
+    return physics.call_why if physics.call == "ffi" else f"a Python callback ({physics.call_why})"
 
 
 def build(cfg: TrainConfig, k: int = 1, configs: Sequence[TrainConfig] = ()) -> Program:
@@ -179,7 +189,7 @@ def build(cfg: TrainConfig, k: int = 1, configs: Sequence[TrainConfig] = ()) -> 
     if k == 1:
         trainer = make_train(cfg, task=task, devices=devices)
         play = make_evaluator(task, trainer.networks, cfg.num_eval_envs, cfg.episode_length)
-        return Program(trainer, 1, devices, 1, trainer.jit_chunk(), jax.jit(play))
+        return Program(trainer, 1, devices, 1, trainer.jit_chunk(), jax.jit(play), _physics_of(task))
     local = k // len(devices)
     limit = getattr(task, "max_vmap", None)
     group = local if limit is None else largest_divisor(local, limit)
@@ -191,4 +201,4 @@ def build(cfg: TrainConfig, k: int = 1, configs: Sequence[TrainConfig] = ()) -> 
         mesh, split = device_mesh(devices), PartitionSpec(AXIS)
         chunk = jax.shard_map(chunk, mesh=mesh, in_specs=(split,), out_specs=(split, split), check_vma=False)
         evaluate = jax.shard_map(evaluate, mesh=mesh, in_specs=(split, split, split), out_specs=split, check_vma=False)
-    return Program(trainer, k, devices, group, jax.jit(chunk, donate_argnums=0), jax.jit(evaluate))
+    return Program(trainer, k, devices, group, jax.jit(chunk, donate_argnums=0), jax.jit(evaluate), _physics_of(task))
