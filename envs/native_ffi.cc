@@ -9,6 +9,8 @@
 #include <mujoco/mjbatch.h>
 #include <mujoco/mujoco.h>
 
+#include <atomic>
+#include <chrono>
 #include <cstdint>
 #include <cstring>
 #include <map>
@@ -150,6 +152,9 @@ int64_t sims_of(const ffi::AnyBuffer& rows, int64_t row_size) {
 
 const int kBadWarnings[] = {mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC};
 
+// Nanoseconds spent in mjb_step by the step handler, for scripts/native_call_cost.py.
+std::atomic<int64_t> physics_ns{0};
+
 // One env step of every simulation: state rows in, ctrl = action, nstep substeps; results: the
 // new rows, whether each failed (an error, or MuJoCo reset it), then the outputs, then cfrc_ext.
 ffi::Error step_impl(ffi::AnyBuffer rows_in, ffi::Buffer<ffi::F32> action, ffi::Result<ffi::AnyBuffer> rows_out,
@@ -183,7 +188,9 @@ ffi::Error step_impl(ffi::AnyBuffer rows_in, ffi::Buffer<ffi::F32> action, ffi::
   for (int64_t i = 0; i < n; i++) {
     for (int w : kBadWarnings) warning[i * mjNWARNING + w].number = 0;
   }
+  auto start = std::chrono::steady_clock::now();
   mjb_step(b, nullptr, 0, nstep, mjSTAGE_NONE);
+  physics_ns += std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - start).count();
   const int* status = mjb_status(b);
   bool* bad = failed->typed_data();
   for (int64_t i = 0; i < n; i++) {
@@ -262,6 +269,9 @@ int64_t ppo_register_model(const mjModel* m) {
   if (!r.models.count(key)) r.models[key] = mj_copyModel(nullptr, m);
   return key;
 }
+
+// Nanoseconds the step handler has spent in mjb_step so far in this process.
+int64_t ppo_physics_ns() { return physics_ns.load(); }
 
 }  // extern "C"
 

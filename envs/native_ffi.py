@@ -111,6 +111,7 @@ def load() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(target))
     lib.ppo_register_model.restype = ctypes.c_int64
     lib.ppo_register_model.argtypes = [ctypes.c_void_p]
+    lib.ppo_physics_ns.restype = ctypes.c_int64
     targets = (
         ("ppo_native_step", lib.PpoNativeStep),
         ("ppo_native_reset", lib.PpoNativeReset),

@@ -61,6 +61,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -88,6 +89,10 @@ from bench_phases import (  # noqa: E402
 )
 from bench_table import header, table  # noqa: E402
 from brax_adapter import brax_stalls, measure_brax  # noqa: E402
+
+#: The native backend stepped through ``jax.pure_callback`` rather than its XLA FFI call, as a
+#: ``--backend`` of its own, so that both are measured back to back in one process.
+NATIVE_CALLBACK = "native-callback"
 
 #: The ``throughput`` layout: the training settings of every row unless ``--layout preset``,
 #: whatever the task's preset says. It is the layout the backend ratios in docs/BENCHMARKS.md
@@ -314,11 +319,13 @@ def measure(
 ) -> Row:
     """Every measurement of one backend and env count (``memory``: only
     :func:`bench_phases.measure_memory`, on one device); raises on failure."""
-    native = backend == "native"
+    physics = "native" if backend == NATIVE_CALLBACK else backend
+    native = physics == "native"
     brax = brax and not native and not memory
     num_devices = 1 if memory else num_devices
-    cfg, settings = row_config(env, num_envs, brax, iterations_per_chunk, num_devices, backend, layout)
-    task = envs.make(cfg.env, backend=backend, **cfg.env_kwargs)
+    cfg, settings = row_config(env, num_envs, brax, iterations_per_chunk, num_devices, physics, layout)
+    os.environ["PPO_JAX_NATIVE_CALL"] = "callback" if backend == NATIVE_CALLBACK else "ffi"
+    task = envs.make(cfg.env, backend=physics, **cfg.env_kwargs)
     t0 = time.perf_counter()
     trainer = make_train(cfg, task, max_vmap=num_envs if memory else None)
     build_s = time.perf_counter() - t0
@@ -362,7 +369,11 @@ def parse_args() -> argparse.Namespace:
     )
     parser.add_argument("--num-devices", type=int, help="devices to split the batch over (default: the trainer's)")
     parser.add_argument(
-        "--backend", nargs="+", default=["mjx"], choices=envs.BACKENDS, help="physics backends, a row each"
+        "--backend",
+        nargs="+",
+        default=["mjx"],
+        choices=(*envs.BACKENDS, NATIVE_CALLBACK),
+        help=f"physics backends, a row each ({NATIVE_CALLBACK}: native through the Python callback)",
     )
     parser.add_argument("--json", help="write the rows (a list, one object per env count) here")
     parser.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
