@@ -349,8 +349,7 @@ NATIVE_TINY = dict(
 @pytest.fixture(scope="session")
 def native_tiny_run(tmp_path_factory) -> Callable[[str], Any]:
     """``native_tiny_run(name)``: a ``NATIVE_TINY`` run of the task with its run directory,
-    trained once per session (test_native, test_suite, test_video): a native program uses a
-    host callback, so the compilation cache never holds it and each run compiles afresh."""
+    trained once per session (test_native, test_suite, test_video)."""
     runs: dict[str, Any] = {}
 
     def get(name: str) -> Any:

@@ -4,7 +4,7 @@ Our tasks draw their reset noise with ``jax.random`` (the Reacher's goal in clos
 Gymnasium's rejection sampling), so no reset matches Gymnasium's seed by seed; what must match is
 the distribution. ``SAMPLES`` reset observations of each task, on each backend (MJX through the
 session's compiled batched reset, ``compiled_task`` in conftest, so nothing compiles again for
-MJX; native through ``jax.jit(jax.vmap(env.reset))``, a host callback, 2-3 s to compile), are
+MJX; native through ``jax.jit(jax.vmap(env.reset))``), are
 compared with as many of ``gymnasium.make("<Task>-v5").reset(seed=i)``, dimension by dimension,
 with a two-sample Kolmogorov-Smirnov test (``scipy.stats.ks_2samp``).
 
