@@ -9,6 +9,7 @@ into Python, with the reason. Both give the same numbers, bit for bit.
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import functools
 import hashlib
 import math
@@ -107,7 +108,11 @@ def load() -> ctypes.CDLL:
     flags, key = _build_inputs()
     target = _cache_dir() / f"ppo_jax_native_{key}.so"
     if not target.exists():
-        _build(target, flags)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with open(target.parent / ".lock", "w") as lock:  # one process builds, the others wait for it
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not target.exists():
+                _build(target, flags)
     lib = ctypes.CDLL(str(target))
     lib.ppo_register_model.restype = ctypes.c_int64
     lib.ppo_register_model.argtypes = [ctypes.c_void_p]

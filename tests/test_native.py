@@ -182,7 +182,7 @@ def test_same_numbers_at_any_thread_count():
     jax.tree.map(np.testing.assert_array_equal, run(one), run(three))
 
 
-@pytest.mark.parametrize("call", ["ffi", "callback"])
+@pytest.mark.parametrize("call", CALLS)
 def test_an_unstable_simulation_is_contained(call):
     """A blown-up environment ends its episode (truncated) at its last state, is counted, and
     leaves the batch's other environments as they would have been."""
@@ -218,7 +218,7 @@ def test_an_unstable_simulation_is_contained(call):
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
 
 
-@pytest.mark.parametrize("call", ["ffi", "callback"])
+@pytest.mark.parametrize("call", CALLS)
 def test_a_failed_step_bootstraps_from_its_last_observation(call):
     """Through the training wrappers: environments whose physics fails (reset states whose thigh
     spins at 1e6 rad/s: MuJoCo resets them on the first substep, mjWARN_BADQACC; one at time 0,
@@ -250,7 +250,7 @@ def test_a_failed_step_bootstraps_from_its_last_observation(call):
     np.testing.assert_array_equal(nxt.obs[1:3], jax.device_get(st.inner.pool.obs)[1:3], "restarted from the pool")
 
 
-@pytest.mark.parametrize("call", ["ffi", "callback"])
+@pytest.mark.parametrize("call", CALLS)
 def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught(call):
     """A reset state (time 0) whose velocity is within mjMAXVAL but whose first substep's ``qacc``
     is not: MuJoCo resets it there, so its clock and numbers look right afterwards and only
@@ -304,7 +304,7 @@ def test_a_blow_up_on_the_first_substep_from_time_zero_is_caught(call):
     assert not again.truncated.any() and not again.metrics["physics_resets"].any()
 
 
-@pytest.mark.parametrize("call", ["ffi", "callback"])
+@pytest.mark.parametrize("call", CALLS)
 def test_humanoid_persistent_batch_steps_exactly_after_its_own_reset(call):
     """The humanoids' persistent batch (one MjData per simulation) resets N environments and then,
     as in training, steps the same N: bit for bit what a fresh task (whose pool has never reset
@@ -428,6 +428,7 @@ def test_the_ffi_step_of_a_vmap_over_seeds_is_one_call():
     assert text.count("custom_call @ppo_native_reset(") == 1
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_native_backend_calls_back_and_says_why(tmp_path, subprocess_env):
     """Where the FFI library cannot be built, the native backend steps through the Python
     callback, and a run's log says so and why."""
