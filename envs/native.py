@@ -294,23 +294,9 @@ class NativePhysics:
         metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (n,)).copy() for k, v in metrics.items()}
         new_before = self.pack_before(d, (n,))
 
-        # Failed: MuJoCo reset it (a warning counted above, or its clock jumped back) or a number is
-        # bad; rolled back and truncated (docs/ARCHITECTURE.md#when-a-physics-step-fails).
-        ts = float(self.model.opt.timestep)
-        elapsed = new[:, 0] - rows[:, 0]
-        unstable = failed | (np.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)
-        q = slice(self.qpos_at.start, self.qvel_at.stop)
-        unstable |= _any_row(~(np.abs(rows[:, q]) <= MAXVAL)) | _any_row(~(np.abs(new[:, q]) <= MAXVAL))
-        unstable |= _any_row(~np.isfinite(new)) | _any_row(~np.isfinite(obs)) | ~np.isfinite(reward)
-        if unstable.any():  # rolled back; step() gives back the observation of the state before
-            new[unstable] = rows[unstable]
-            new_before[unstable] = before_numbers[unstable]
-            obs[unstable] = 0.0
-            reward[unstable] = 0.0
-            terminated[unstable] = False
-            for v in metrics.values():
-                v[unstable] = 0.0
-        metrics["physics_resets"] = unstable.astype(np.float64)
+        new, new_before, obs, reward, terminated, unstable, metrics = self.contain_failures(
+            rows, new, before_numbers, new_before, failed, obs, reward, terminated, metrics, np
+        )
         return (
             _words(new).reshape(lead + (-1,)),
             _words(new_before).reshape(lead + (-1,)),
@@ -319,6 +305,46 @@ class NativePhysics:
             terminated.reshape(lead),
             unstable.reshape(lead),
             {k: v.astype(np.float32).reshape(lead) for k, v in metrics.items()},
+        )
+
+    def contain_failures(
+        self,
+        rows: Any,
+        new: Any,
+        before: Any,
+        new_before: Any,
+        failed: Any,
+        obs: Any,
+        reward: Any,
+        terminated: Any,
+        metrics: dict[str, Any],
+        xp: Any,
+    ) -> tuple[Any, ...]:
+        """A step's outputs with its failed environments rolled back and truncated (on the host in
+        numpy, ``[n, ...]``, or traced, one environment; docs/ARCHITECTURE.md#when-a-physics-step-fails).
+
+        Failed: MuJoCo reported or reset it (``failed``), its clock did not advance ``frame_skip``
+        substeps, or a position, velocity, state number, observation or reward is bad. Returns
+        ``(new, new_before, obs, reward, terminated, unstable, metrics)``, the metrics with
+        ``physics_resets``; the observation of a failed step is zero here (``step`` gives back the
+        one of the state rolled back to)."""
+        ts = float(self.model.opt.timestep)
+        row = lambda x: xp.any(x, axis=-1)  # noqa: E731
+        unstable = failed | (xp.abs(new[..., 0] - rows[..., 0] - self.task.frame_skip * ts) > 0.5 * ts)
+        q = slice(self.qpos_at.start, self.qvel_at.stop)
+        unstable = unstable | row(~(xp.abs(rows[..., q]) <= MAXVAL)) | row(~(xp.abs(new[..., q]) <= MAXVAL))
+        unstable = unstable | row(~xp.isfinite(new)) | row(~xp.isfinite(obs)) | ~xp.isfinite(reward)
+        rolled = unstable[..., None]
+        metrics = {k: xp.where(unstable, 0.0, v) for k, v in metrics.items()}
+        metrics["physics_resets"] = unstable.astype(xp.float64)
+        return (
+            xp.where(rolled, rows, new),
+            xp.where(rolled, before, new_before),
+            xp.where(rolled, 0.0, obs),
+            xp.where(unstable, 0.0, reward),
+            terminated & ~unstable,
+            unstable,
+            metrics,
         )
 
     # ---------------------------------------------------------------- interop

@@ -265,8 +265,6 @@ def step(physics: Any, integration: Any, before: Any, action: Any) -> tuple[Any,
     import jax.numpy as jnp
     import numpy as np
 
-    from envs.base import MAXVAL
-
     shapes, fields = _outputs(physics)
     if physics.rne:
         shapes.append(jax.ShapeDtypeStruct((2 * math.prod(physics.field_shapes["cfrc_ext"]),), jnp.uint32))
@@ -297,17 +295,8 @@ def step(physics: Any, integration: Any, before: Any, action: Any) -> tuple[Any,
         metrics = {k: jnp.asarray(v, jnp.float64) for k, v in metrics.items()}
         new_before = physics.pack_before(d, (), jnp).astype(jnp.float64)
 
-        ts = float(physics.model.opt.timestep)
-        elapsed = new[0] - rows[0]
-        unstable = failed | (jnp.abs(elapsed - task.frame_skip * ts) > 0.5 * ts)
-        q = slice(physics.qpos_at.start, physics.qvel_at.stop)
-        unstable |= jnp.any(~(jnp.abs(rows[q]) <= MAXVAL)) | jnp.any(~(jnp.abs(new[q]) <= MAXVAL))
-        unstable |= jnp.any(~jnp.isfinite(new)) | jnp.any(~jnp.isfinite(obs)) | ~jnp.isfinite(reward)
-        new = jnp.where(unstable, rows, new)
-        new_before = jnp.where(unstable, before_numbers, new_before)
-        obs = jnp.where(unstable, 0.0, obs).astype(jnp.float32)
-        reward = jnp.where(unstable, 0.0, reward).astype(jnp.float32)
-        terminated = terminated & ~unstable
-        metrics = {k: jnp.where(unstable, 0.0, v).astype(jnp.float32) for k, v in metrics.items()}
-        metrics["physics_resets"] = unstable.astype(jnp.float32)
+        new, new_before, obs, reward, terminated, unstable, metrics = physics.contain_failures(
+            rows, new, before_numbers, new_before, failed, obs, reward, terminated, metrics, jnp
+        )
+        metrics = {k: v.astype(jnp.float32) for k, v in metrics.items()}
         return _words(new), _words(new_before), obs, reward, terminated, unstable, metrics
