@@ -39,6 +39,16 @@ Registry& registry() {
   return *r;
 }
 
+const char kUnregistered[] = "model not registered in this process (build the task's native physics first)";
+
+// The registered copy of the model of key model, or nullptr.
+const mjModel* find_model(int64_t model) {
+  Registry& r = registry();
+  std::lock_guard<std::mutex> lock(r.mu);
+  auto found = r.models.find(model);
+  return found == r.models.end() ? nullptr : found->second;
+}
+
 std::vector<std::string> split_fields(std::string_view fields) {
   std::vector<std::string> out;
   size_t start = 0;
@@ -54,18 +64,12 @@ std::vector<std::string> split_fields(std::string_view fields) {
 // One batch, leased for one call and returned to the pool after it.
 class Lease {
  public:
-  Lease(int64_t model, int64_t nsim, int32_t nthread, int32_t persistent, std::string_view fields)
+  // m: the registered model of key model (find_model).
+  Lease(const mjModel* m, int64_t model, int64_t nsim, int32_t nthread, int32_t persistent, std::string_view fields)
       : key_(model, nsim, nthread, persistent, std::string(fields)) {
     Registry& r = registry();
-    const mjModel* m = nullptr;
     {
       std::lock_guard<std::mutex> lock(r.mu);
-      auto found = r.models.find(model);
-      if (found == r.models.end()) {
-        error_ = "model not registered in this process (build the task's native physics first)";
-        return;
-      }
-      m = found->second;
       auto& free = r.free[key_];
       if (!free.empty()) {
         batch_ = free.back();
@@ -109,9 +113,9 @@ class Lease {
 };
 
 // Copies each output field of every simulation into its result (nsim x size mjtNum each).
-ffi::Error copy_outputs(mjBatch* b, std::string_view fields, ffi::RemainingRets& rets, size_t first) {
-  size_t i = first;
-  for (const std::string& f : split_fields(fields)) {
+ffi::Error copy_outputs(mjBatch* b, const std::vector<std::string>& fields, ffi::RemainingRets& rets) {
+  size_t i = 0;
+  for (const std::string& f : fields) {
     int size = 0;
     void* src = mjb_output(b, f.c_str(), &size, nullptr);
     auto out = rets.get<ffi::AnyBuffer>(i++);
@@ -160,21 +164,15 @@ std::atomic<int64_t> physics_ns{0};
 ffi::Error step_impl(ffi::AnyBuffer rows_in, ffi::Buffer<ffi::F32> action, ffi::Result<ffi::AnyBuffer> rows_out,
                      ffi::Result<ffi::Buffer<ffi::PRED>> failed, ffi::RemainingRets rest, int64_t model,
                      int32_t nthread, int32_t persistent, int32_t nstep, std::string_view fields, int32_t rne) {
-  const mjModel* m;
-  {
-    Registry& r = registry();
-    std::lock_guard<std::mutex> lock(r.mu);
-    auto found = r.models.find(model);
-    if (found == r.models.end()) return ffi::Error::InvalidArgument("model not registered in this process");
-    m = found->second;
-  }
+  const mjModel* m = find_model(model);
+  if (!m) return ffi::Error::InvalidArgument(kUnregistered);
   int nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   int64_t n = sims_of(rows_in, nstate);
   if (n == 0) return ffi::Error::Success();
   if (static_cast<int64_t>(action.element_count()) != n * m->nu) {
     return ffi::Error::InvalidArgument("action size does not match the state rows");
   }
-  Lease lease(model, n, nthread, persistent, fields);
+  Lease lease(m, model, n, nthread, persistent, fields);
   if (!lease.get()) return ffi::Error::Internal(lease.error());
   mjBatch* b = lease.get();
   mjtNum* state = mjb_state(b);
@@ -199,8 +197,9 @@ ffi::Error step_impl(ffi::AnyBuffer rows_in, ffi::Buffer<ffi::F32> action, ffi::
     bad[i] = status[i] != 0 || reset;
   }
   std::memcpy(rows_out->untyped_data(), state, static_cast<size_t>(n) * nstate * sizeof(mjtNum));
-  if (ffi::Error e = copy_outputs(b, fields, rest, 0); e.failure()) return e;
-  if (rne) return copy_cfrc_ext(b, rest, split_fields(fields).size());
+  std::vector<std::string> names = split_fields(fields);
+  if (ffi::Error e = copy_outputs(b, names, rest); e.failure()) return e;
+  if (rne) return copy_cfrc_ext(b, rest, names.size());
   return ffi::Error::Success();
 }
 
@@ -209,18 +208,12 @@ ffi::Error step_impl(ffi::AnyBuffer rows_in, ffi::Buffer<ffi::F32> action, ffi::
 ffi::Error reset_impl(ffi::Buffer<ffi::F32> qpos, ffi::Buffer<ffi::F32> qvel, ffi::Result<ffi::AnyBuffer> rows_out,
                       ffi::RemainingRets rest, int64_t model, int32_t nthread, int32_t persistent,
                       std::string_view fields) {
-  const mjModel* m;
-  {
-    Registry& r = registry();
-    std::lock_guard<std::mutex> lock(r.mu);
-    auto found = r.models.find(model);
-    if (found == r.models.end()) return ffi::Error::InvalidArgument("model not registered in this process");
-    m = found->second;
-  }
+  const mjModel* m = find_model(model);
+  if (!m) return ffi::Error::InvalidArgument(kUnregistered);
   int nstate = mj_stateSize(m, mjSTATE_INTEGRATION);
   int64_t n = static_cast<int64_t>(qpos.element_count()) / m->nq;
   if (n == 0) return ffi::Error::Success();
-  Lease lease(model, n, nthread, persistent, fields);
+  Lease lease(m, model, n, nthread, persistent, fields);
   if (!lease.get()) return ffi::Error::Internal(lease.error());
   mjBatch* b = lease.get();
   mjb_reset(b, nullptr, 0, nullptr, mjSTAGE_NONE);
@@ -234,7 +227,7 @@ ffi::Error reset_impl(ffi::Buffer<ffi::F32> qpos, ffi::Buffer<ffi::F32> qvel, ff
   }
   mjb_forward(b, nullptr, 0, mjSTAGE_ACC);
   std::memcpy(rows_out->untyped_data(), mjb_state(b), static_cast<size_t>(n) * nstate * sizeof(mjtNum));
-  return copy_outputs(b, fields, rest, 0);
+  return copy_outputs(b, split_fields(fields), rest);
 }
 
 // Its input, copied: an opaque step XLA cannot fuse through (so that a product feeding a sum
