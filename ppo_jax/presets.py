@@ -126,13 +126,13 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
     # rewards normalised, the learning rate annealed.
     "ant": dict(_WIDE_CHEAP, total_timesteps=1_000_000, anneal_lr=True),
     # RL Zoo's Swimmer settings (gamma 0.9999: the reward is a slow drift forward; lambda 0.98,
-    # lr 6e-4, 10 epochs of 256-sample minibatches of a 4096-step rollout, rewards normalised),
-    # the rollout as 16 envs x 256 steps where RL Zoo's is 4 x 1024.
+    # lr 6e-4, 10 epochs of 256-sample minibatches of a 4096-step rollout as 4 envs x 1024
+    # steps, rewards normalised). As 16 x 256, one seed in three stayed at ~119.
     "swimmer": dict(
         _WIDE_CHEAP,
         total_timesteps=1_000_000,
-        num_envs=16,
-        unroll_length=256,
+        num_envs=4,
+        unroll_length=1024,
         num_minibatches=16,
         learning_rate=6e-4,
         gamma=0.9999,
