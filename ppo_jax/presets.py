@@ -123,8 +123,10 @@ _PPO_PRESETS: dict[str, dict[str, Any]] = {
         num_eval_envs=16,
     ),
     # HalfCheetah's wide layout (64 envs x 64 steps, 10 epochs of 1024-sample minibatches),
-    # rewards normalised, the learning rate annealed.
-    "ant": dict(_WIDE_CHEAP, total_timesteps=1_000_000, anneal_lr=True),
+    # rewards normalised, the learning rate annealed, and a narrow initial policy: with
+    # log-std 0 the control cost of the noise (~2 per step) outweighs the healthy reward (1)
+    # and the policy learns to end its episodes.
+    "ant": dict(_WIDE_CHEAP, total_timesteps=2_000_000, anneal_lr=True, init_log_std=-1.0),
     # RL Zoo's Swimmer settings (gamma 0.9999: the reward is a slow drift forward; lambda 0.98,
     # lr 6e-4, 10 epochs of 256-sample minibatches of a 4096-step rollout as 4 envs x 1024
     # steps, rewards normalised). As 16 x 256, one seed in three stayed at ~119.

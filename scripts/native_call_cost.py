@@ -1,14 +1,17 @@
 """What calling MuJoCo from inside the compiled program costs per call, on each of the native
 backend's two ways (the XLA FFI call and the Python callback), beside the physics alone.
 
-    python scripts/native_call_cost.py [--env halfcheetah] [--num-envs 8 64 1024] [--steps 2000]
+    python scripts/native_call_cost.py [--env halfcheetah] [--num-envs 8 64 1024] [--steps 2000] [--envpool]
 
 For each env count, three figures per step of the whole batch, measured back to back in one
 process: ``physics`` is a bare ``mujoco.batch.Batch`` stepped from a Python loop (``frame_skip``
 substeps, the task's threads; no observation, no reward); ``ffi`` and ``callback`` are the task's
 own step (physics, observation, reward, failure checks) vmapped over the batch, ``--steps`` of
 them in one jitted ``lax.scan``. The FFI library also times its own ``mjb_step`` calls: the FFI call's ``overhead`` is its time
-less that; the callback's is its time less the Python loop's.
+less that; the callback's is its time less the Python loop's. ``--envpool`` adds EnvPool's step of the
+same Gymnasium task (``envpool.make(..., env_type="gymnasium")``, its C++ MuJoCo envs on the same
+number of threads; ``pip install envpool``), stepped from Python with the same actions, and the
+ratio of its time to the FFI step's.
 """
 
 from __future__ import annotations
@@ -67,22 +70,43 @@ def task_steps(name: str, call: str, n: int, steps: int) -> tuple[float, float]:
     return wall / steps, physics / steps if call == "ffi" else float("nan")
 
 
+def envpool_step(name: str, n: int, threads: int, steps: int) -> float:
+    """Seconds per step of ``n`` envs of EnvPool's build of the task's Gymnasium id."""
+    import envpool
+
+    pool = envpool.make(envs.gymnasium_id(name), env_type="gymnasium", num_envs=n, num_threads=threads, seed=0)
+    space = pool.action_space
+    action = np.random.default_rng(0).uniform(space.low, space.high, (n, *space.shape)).astype(space.dtype)
+    pool.reset()
+    pool.step(action)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        pool.step(action)
+    return (time.perf_counter() - t0) / steps
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="halfcheetah")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[8, 64, 1024])
     parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--envpool", action="store_true", help="add EnvPool's step of the same task")
     args = parser.parse_args()
     task = envs.make(args.env, backend="native")
     print(f"{args.env}, {task.physics.threads} threads: microseconds per step of the whole batch")
     head = ("envs", "physics (loop)", "ffi", "its physics", "ffi overhead", "callback", "callback overhead")
+    head += ("envpool", "envpool / ffi") if args.envpool else ()
     print("  ".join(f"{h:>14}" for h in head))
     for n in args.num_envs:
         steps = max(50, args.steps * 8 // n)
         bare = physics_alone(task, n, steps)
         (ffi, inside), (callback, _) = task_steps(args.env, "ffi", n, steps), task_steps(args.env, "callback", n, steps)
         us = [1e6 * x for x in (bare, ffi, inside, ffi - inside, callback, callback - bare)]
-        print(f"{n:>14}" + "".join(f"  {u:14.1f}" for u in us), flush=True)
+        line = f"{n:>14}" + "".join(f"  {u:14.1f}" for u in us)
+        if args.envpool:
+            pool = envpool_step(args.env, n, task.physics.threads, steps)
+            line += f"  {1e6 * pool:14.1f}  {pool / ffi:14.2f}"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":
