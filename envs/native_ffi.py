@@ -227,8 +227,39 @@ def _outputs(physics: Any) -> tuple[list[Any], str]:
     return shapes, ",".join(physics.derived)
 
 
+def _batched_in_x64(fn: Any) -> Any:
+    """``fn`` (arrays in and out, float64 only inside) whose ``jax.vmap`` traces ``fn`` anew.
+
+    A vmap applied to a traced program (the runs of a sweep: a vmap over the chunk's
+    ``lax.scan``) batches each operation of it by its batching rule, outside ``fn``'s
+    ``jax.enable_x64`` and so with float64 truncated to float32. Under
+    ``jax.custom_batching.custom_vmap`` the rule is this one instead: ``jax.vmap(fn)``,
+    traced inside ``fn``'s own x64 context, and itself batched the same way."""
+    import jax
+
+    wrapped = jax.custom_batching.custom_vmap(fn)
+
+    @wrapped.def_vmap
+    def rule(axis_size: int, in_batched: Any, *args: Any) -> Any:
+        axes = tuple(jax.tree.map(lambda b: 0 if b else None, batched) for batched in in_batched)
+        out = _batched_in_x64(jax.vmap(fn, in_axes=axes, axis_size=axis_size))(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return wrapped
+
+
 def reset(physics: Any, qpos: Any, qvel: Any) -> tuple[Any, ...]:
     """:meth:`envs.native.NativePhysics._host_reset` as an FFI call and the task's hooks in XLA."""
+    return _batched_in_x64(functools.partial(_reset, physics))(qpos, qvel)
+
+
+def step(physics: Any, integration: Any, before: Any, action: Any) -> tuple[Any, ...]:
+    """:meth:`envs.native.NativePhysics._host_step` as an FFI call and the task's hooks in XLA;
+    a failed step is rolled back the same way (docs/ARCHITECTURE.md#when-a-physics-step-fails)."""
+    return _batched_in_x64(functools.partial(_step, physics))(integration, before, action)
+
+
+def _reset(physics: Any, qpos: Any, qvel: Any) -> tuple[Any, ...]:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -258,9 +289,7 @@ def reset(physics: Any, qpos: Any, qvel: Any) -> tuple[Any, ...]:
     return rows_words, before, obs, metrics
 
 
-def step(physics: Any, integration: Any, before: Any, action: Any) -> tuple[Any, ...]:
-    """:meth:`envs.native.NativePhysics._host_step` as an FFI call and the task's hooks in XLA;
-    a failed step is rolled back the same way (docs/ARCHITECTURE.md#when-a-physics-step-fails)."""
+def _step(physics: Any, integration: Any, before: Any, action: Any) -> tuple[Any, ...]:
     import jax
     import jax.numpy as jnp
     import numpy as np

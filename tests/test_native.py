@@ -428,6 +428,24 @@ def test_the_ffi_step_of_a_vmap_over_seeds_is_one_call():
     assert text.count("custom_call @ppo_native_reset(") == 1
 
 
+def test_a_vmap_over_a_scan_of_ffi_steps_steps_each_run_as_alone():
+    """A sweep's runs are a ``jax.vmap`` over the chunk's ``lax.scan``, which batches the traced
+    steps outside the FFI step's float64 tracing (Humanoid's hooks take a float64 einsum): each
+    run's states are, to the bit, those of its scan alone."""
+    task = make("humanoid", "ffi")
+    env = envs.wrap_for_eval(task, 2)
+    action = jnp.full((2, task.action_size), 0.1)
+
+    def run(key):
+        return jax.lax.scan(lambda s, _: (env.step(s, action), None), env.reset(key), None, length=3)[0]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    both, alone = jax.device_get(jax.jit(jax.vmap(run))(keys)), jax.jit(run)
+    for i in range(2):
+        for x, y in zip(jax.tree.leaves(both), jax.tree.leaves(jax.device_get(alone(keys[i]))), strict=True):
+            np.testing.assert_array_equal(x[i], y)
+
+
 @pytest.mark.slow
 def test_without_a_compiler_the_native_backend_calls_back_and_says_why(tmp_path, subprocess_env):
     """Where the FFI library cannot be built, the native backend steps through the Python
