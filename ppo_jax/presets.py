@@ -4,7 +4,7 @@ Stable-Baselines3 settings (:data:`SB3_SETTINGS`) and the published scores they 
 measured against (:data:`PUBLISHED`).
 
 A preset comes in two layouts (:data:`LAYOUTS`): ``cpu`` (:data:`PRESETS`), the one that
-reaches the published score soonest in wall time on a CPU's native backend (8-256 envs,
+reaches the published score soonest in wall time on a CPU's native backend (4-256 envs,
 many small updates per sample), and ``parallel`` (:data:`PARALLEL_PRESETS`, PPO), thousands
 of environments per update, the layout of an accelerator. :func:`choose_layout` is how
 ``--preset auto`` picks between them."""

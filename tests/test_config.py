@@ -167,14 +167,15 @@ def test_the_parallel_presets_are_2048_envs_and_keep_the_cpu_presets_update():
 
 
 def test_every_cpu_preset_is_the_few_env_layout():
-    """ppo_jax/presets.py and README.md: the ``cpu`` layout is "few envs" (8-256), and every
-    algorithm has a preset for the same tasks (a task trained by ppo can be by a2c and trpo)."""
+    """ppo_jax/presets.py and docs/USAGE.md: the ``cpu`` layout is "few envs" (4-256; Swimmer's is
+    RL Zoo's 4 x 1024), and every algorithm has a preset for the same tasks (a task trained by ppo
+    can be by a2c and trpo)."""
     tasks = set(PRESETS["ppo"])
     for algo, presets in PRESETS.items():
         assert set(presets) == tasks, algo
         for task in presets:
             cfg = preset(task, algo=algo)
-            assert 8 <= cfg.num_envs <= 256, (algo, task, cfg.num_envs)
+            assert 4 <= cfg.num_envs <= 256, (algo, task, cfg.num_envs)
 
 
 def test_the_layout_follows_the_device_and_the_backend():
