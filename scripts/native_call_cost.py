@@ -17,6 +17,7 @@ ratio of its time to the FFI step's.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import time
 
@@ -92,6 +93,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--envpool", action="store_true", help="add EnvPool's step of the same task")
     args = parser.parse_args()
+    if args.envpool and importlib.util.find_spec("envpool") is None:
+        parser.error("--envpool needs EnvPool: pip install -c constraints.txt -e '.[bench]'")
     task = envs.make(args.env, backend="native")
     print(f"{args.env}, {task.physics.threads} threads: microseconds per step of the whole batch")
     head = ("envs", "physics (loop)", "ffi", "its physics", "ffi overhead", "callback", "callback overhead")
